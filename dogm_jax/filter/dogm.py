@@ -1,0 +1,427 @@
+"""The four-state dynamic occupancy grid filter (CMCDOT-style), as pure JAX functions.
+
+State per cell: masses of free (F), occupied-static (S), occupied-dynamic (D) and unknown (U),
+summing to 1. The velocity distribution of the dynamic mass is carried by a fixed number N of
+particles whose weights are dynamic mass: the particles in a cell sum to that cell's predicted D.
+
+One step (`step`) is: inverse sensor model -> predict -> update -> birth -> resample.
+
+Predict (dt seconds): every mass keeps a fraction ``keep = exp(-dt / tau)``, the rest ages into U.
+F and S stay in their cells; particles move at constant velocity with process noise and carry the
+dynamic mass into the cells they reach (``D_p = segment_sum(weights)``, capped at 1); incoming
+dynamic mass displaces F and S proportionally, and the net dynamic mass that leaves a cell
+becomes free (a moving object leaves free space behind it).
+Particles that leave the grid, or become non-finite, die (weight 0) and are counted.
+
+Update with the measurement masses ``(m_O, m_F, m_U = 1 - m_O - m_F)`` (Dempster's rule, the
+conflict ``K = (S_p + D_p) m_F`` normalised away), except that occupancy seen where the prediction
+had none is *born* instead of discarded:
+
+    F+ = [F_p (1 - m_O) + U_p m_F] / (1 - K)
+    S+ = [S_p (1 - m_F) + ((1 - beta) U_p + (1 - gamma) F_p) m_O] / (1 - K)
+    D+ = [D_p (1 - m_F) + (beta U_p + gamma F_p) m_O] / (1 - K)
+    U+ = [U_p m_U] / (1 - K)
+
+with ``beta = (D_p + beta_0 kappa) / (S_p + D_p + kappa)``: occupancy re-observed out of unknown
+mass follows the cell's own static:dynamic ratio, and where the cell holds no occupied mass the
+prior ``beta_0 = unknown_birth_dynamic_fraction`` (new occupancy is mostly static), and ``gamma = appearance_dynamic_fraction`` (occupancy appearing in predicted free space
+is what a moving object does). The four still sum to 1. The new dynamic mass (the last term of D+) is explained by the
+persistent particles in proportion ``rho = D_p / (D_p + p_B (1 - D_p))`` (``p_B =
+birth_probability``): they are scaled up by it, as in the particle DOGM of Nuss et al., and only
+the share ``1 - rho`` is born. Persistent particles are thus reweighted by
+``(1 - m_F) / (1 - K) + rho new / D_p`` of their cell; the newborn mass is given to N_b particles,
+placed in cells by systematic sampling proportional to it (uniform inside the cell, velocities
+from a Gaussian prior clipped at ``max_speed_mps``). Birth mass in cells that drew no newborn
+particle (too small to sample) goes to S and is counted. Finally the N + N_b particles are
+resampled systematically back to N equal-weight particles.
+
+Everything is static-shaped: `jit`, `vmap` (batches of sequences) and `lax.scan` (time, in `run`)
+apply without retracing. Randomness is explicit: `draw_step_noise` draws every random number a
+step uses, and `step_with_noise` is deterministic given them (`reference.py` consumes the same).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dogm_jax.filter.params import FilterParams
+from dogm_jax.filter.sensor import Evidence, SensorDiagnostics, inverse_sensor_model
+
+_TINY = 1e-12
+
+
+class Particles(NamedTuple):
+    """Particles of the dynamic mass, each field ``(N,)`` float32 (grid frame, metres and m/s)."""
+
+    x: jax.Array
+    y: jax.Array
+    vx: jax.Array
+    vy: jax.Array
+    weight: jax.Array  # dynamic mass carried; 0 = dead
+
+
+class FilterState(NamedTuple):
+    """The filter state: four ``(H, W)`` float32 mass grids summing to 1, and the particles."""
+
+    free: jax.Array
+    static: jax.Array
+    dynamic: jax.Array
+    unknown: jax.Array
+    particles: Particles
+
+
+class StepNoise(NamedTuple):
+    """Every random number one step uses (standard normal or uniform in [0, 1))."""
+
+    position: jax.Array  # (N, 2) zero mean, unit variance: particle position noise
+    velocity: jax.Array  # (N, 2) zero mean, unit variance: particle velocity noise
+    birth_offset: jax.Array  # (N_b, 2) uniform: newborn position inside its cell (row, col)
+    birth_velocity: jax.Array  # (N_b, 2) normal: newborn velocity
+    birth_u0: jax.Array  # () uniform: systematic sampling offset of the newborn cells
+    resample_u0: jax.Array  # () uniform: systematic resampling offset
+
+
+class StepDiagnostics(NamedTuple):
+    """Counts and masses of one step (scalars)."""
+
+    sensor: SensorDiagnostics
+    dt_invalid: jax.Array  # 1 if dt was NaN/inf/negative (the step then used dt = 0)
+    particles_left_grid: jax.Array  # live particles predicted outside the grid (killed)
+    particles_nonfinite: jax.Array  # live particles whose prediction was NaN/inf (killed)
+    newborn_mass: jax.Array  # dynamic mass given to newborn particles
+    unplaced_birth_mass: jax.Array  # dynamic birth mass too small to draw a particle (moved to S)
+    dynamic_mass: jax.Array  # total D after the step
+
+
+class Prediction(NamedTuple):
+    """The predicted state before the measurement (grids ``(H, W)``, particles ``(N,)``)."""
+
+    free: jax.Array
+    static: jax.Array
+    dynamic: jax.Array
+    unknown: jax.Array
+    particles: Particles  # moved; weights aged, not yet capped
+    cell: jax.Array  # (N,) int32 flat cell of each particle (0 for dead ones)
+    cap: jax.Array  # (H, W) factor bringing the particle weights of a cell to the capped D
+    left_grid: jax.Array
+    nonfinite: jax.Array
+
+
+class Posterior(NamedTuple):
+    """Masses after the measurement (``(H, W)``); dynamic split into persistent and newborn."""
+
+    free: jax.Array
+    static: jax.Array
+    unknown: jax.Array
+    dynamic_persistent: jax.Array
+    dynamic_birth: jax.Array
+    particle_factor: jax.Array  # (H, W) reweighting of the persistent particles in each cell
+
+
+def init(params: FilterParams) -> FilterState:
+    """All-unknown grids and N dead particles."""
+    shape = params.grid.shape
+    zeros = jnp.zeros(shape, jnp.float32)
+    p = jnp.zeros((params.num_particles,), jnp.float32)
+    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p))
+
+
+def draw_step_noise(key, params: FilterParams) -> StepNoise:
+    """Draw the random numbers of one step from ``key``."""
+    n, nb = params.num_particles, params.num_birth_particles
+    k = jax.random.split(key, 4)
+    # Process noise is uniform on [-sqrt(3), sqrt(3)] (unit variance), not Gaussian: inside the
+    # step the Gaussian's erf_inv over 4N numbers cost ~20 ms per step on a 2-core CPU, and the
+    # shape of a per-step random walk hardly matters (its sum over steps is near-Gaussian anyway).
+    half_width = 3.0**0.5
+    process = jax.random.uniform(k[0], (2 * n, 2), jnp.float32, -half_width, half_width)
+    u0 = jax.random.uniform(k[3], (2,), jnp.float32)
+    return StepNoise(
+        position=process[:n],
+        velocity=process[n:],
+        birth_offset=jax.random.uniform(k[1], (nb, 2), jnp.float32),
+        birth_velocity=jax.random.normal(k[2], (nb, 2), jnp.float32),
+        birth_u0=u0[0],
+        resample_u0=u0[1],
+    )
+
+
+def sanitize_dt(dt):
+    """``(dt, invalid)``: NaN, inf or negative dt becomes 0 (no motion, no ageing) and is flagged."""
+    dt = jnp.asarray(dt, jnp.float32)
+    ok = jnp.isfinite(dt) & (dt >= 0)
+    return jnp.where(ok, dt, 0.0), (~ok).astype(jnp.int32)
+
+
+def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams) -> Prediction:
+    """Age the masses and move the dynamic mass with its particles (see the module docstring)."""
+    grid = params.grid
+    keep = jnp.exp(-dt / params.ageing_time_constant_s)
+    p = state.particles
+    sig_v = params.velocity_noise_mps_per_sqrt_s * jnp.sqrt(dt)
+    sig_p = params.position_noise_m_per_sqrt_s * jnp.sqrt(dt)
+    vx = p.vx + sig_v * noise.velocity[:, 0]
+    vy = p.vy + sig_v * noise.velocity[:, 1]
+    # Mid-point integration: the velocity noise is an acceleration over the step.
+    x = p.x + 0.5 * (p.vx + vx) * dt + sig_p * noise.position[:, 0]
+    y = p.y + 0.5 * (p.vy + vy) * dt + sig_p * noise.position[:, 1]
+    # Materialise the moved particles once. Without the barrier XLA fuses the noise transform
+    # (erf_inv of the random bits) into each of the many consumers of x, y, vx, vy and computes
+    # it over and over (measured on CPU: 55 ms per step instead of ~30 ms).
+    x, y, vx, vy = jax.lax.optimization_barrier((x, y, vx, vy))
+    live = p.weight > 0
+    finite = jnp.isfinite(x) & jnp.isfinite(y) & jnp.isfinite(vx) & jnp.isfinite(vy)
+    cell, inside = grid.flat_index(jnp.stack([jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)], -1))
+    alive = live & finite & inside
+    zero = jnp.float32(0.0)
+    moved = Particles(
+        x=jnp.where(alive, x, zero),
+        y=jnp.where(alive, y, zero),
+        vx=jnp.where(alive, vx, zero),
+        vy=jnp.where(alive, vy, zero),
+        weight=jnp.where(alive, p.weight * keep, zero),
+    )
+    cell = jnp.where(alive, cell, 0)
+    dynamic_raw = jax.ops.segment_sum(moved.weight, cell, grid.num_cells).reshape(grid.shape)
+    dynamic = jnp.minimum(dynamic_raw, 1.0)
+    cap = jnp.where(dynamic_raw > 1.0, dynamic / jnp.maximum(dynamic_raw, _TINY), 1.0)
+    # Net dynamic mass that left a cell becomes free: a moving object leaves free space behind.
+    # (As unknown it would be re-observed as occupied and born mostly static, so the sliding
+    # side of a passing car would turn static.)
+    vacated = jnp.maximum(keep * state.dynamic - dynamic, 0.0)
+    free, static = keep * state.free + params.vacated_free_fraction * vacated, keep * state.static
+    # Incoming dynamic mass displaces free and static mass proportionally.
+    room = 1.0 - dynamic
+    fs = free + static
+    scale = jnp.where(fs > room, room / jnp.maximum(fs, _TINY), 1.0)
+    free, static = free * scale, static * scale
+    unknown = jnp.clip(1.0 - free - static - dynamic, 0.0, 1.0)
+    return Prediction(
+        free=free,
+        static=static,
+        dynamic=dynamic,
+        unknown=unknown,
+        particles=moved,
+        cell=cell,
+        cap=cap,
+        left_grid=jnp.sum(live & finite & ~inside, dtype=jnp.int32),
+        nonfinite=jnp.sum(live & ~finite, dtype=jnp.int32),
+    )
+
+
+def update(pred: Prediction, evidence: Evidence, params: FilterParams) -> Posterior:
+    """Combine the prediction with the measurement masses (see the module docstring)."""
+    m_occ, m_free = evidence.occupied, evidence.free
+    m_unknown = jnp.clip(1.0 - m_occ - m_free, 0.0, 1.0)
+    gamma = params.appearance_dynamic_fraction
+    # Occupancy re-observed out of unknown mass follows the cell's own static:dynamic ratio (the
+    # unknown part of an occupied cell is mostly aged occupancy of the same kind); a cell with no
+    # occupied mass falls back to the prior share beta.
+    kappa = params.unknown_birth_prior_mass
+    beta = (pred.dynamic + params.unknown_birth_dynamic_fraction * kappa) / (pred.static + pred.dynamic + kappa)
+    norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)
+    confirmed = (1.0 - m_free) * norm  # what happens to S and D masses
+    new_occupancy = m_occ * norm
+    new_dynamic = (beta * pred.unknown + gamma * pred.free) * new_occupancy
+    # Where particles predicted dynamic mass, they explain most of the new dynamic mass (share
+    # rho = D_p / (D_p + p_B (1 - D_p))) and are scaled up; only the rest is born. This
+    # multiplicative reweighting is what concentrates the particles on the right velocities.
+    # rho / D_p = 1 / (D_p + p_B (1 - D_p)) stays finite where D_p = 0.
+    explained_per_mass = new_dynamic / (pred.dynamic + params.birth_probability * (1.0 - pred.dynamic))
+    explained = pred.dynamic * explained_per_mass
+    return Posterior(
+        free=(pred.free * (1.0 - m_occ) + pred.unknown * m_free) * norm,
+        static=pred.static * confirmed + ((1.0 - beta) * pred.unknown + (1.0 - gamma) * pred.free) * new_occupancy,
+        unknown=pred.unknown * m_unknown * norm,
+        dynamic_persistent=pred.dynamic * confirmed + explained,
+        dynamic_birth=new_dynamic - explained,
+        particle_factor=pred.cap * (confirmed + explained_per_mass),
+    )
+
+
+def systematic_indices(weights, num_samples: int, u0):
+    """Systematic resampling: which of M weighted items each of ``num_samples`` draws copies.
+
+    Item j is drawn for the sample positions ``(k + u0) / n`` that fall in
+    ``[c_{j-1}, c_j)`` of the normalised cumulative weights ``c``. Computed without a search:
+    the first sample of each item is scattered into an owner array and a running maximum fills
+    the rest (O(M + n)).
+
+    Args:
+      weights: ``(M,)`` non-negative weights (all zero is allowed: every index is then 0).
+      num_samples: n, static.
+      u0: scalar in [0, 1).
+    Returns:
+      ``(n,)`` int32 indices, non-decreasing.
+    """
+    cumulative = jnp.cumsum(weights)
+    total = cumulative[-1]
+    c = jnp.where(cumulative >= total, 1.0, cumulative / jnp.maximum(total, _TINY))
+    c_prev = jnp.concatenate([jnp.zeros((1,), c.dtype), c[:-1]])
+    first = jnp.ceil(c_prev * num_samples - u0).astype(jnp.int32)
+    end = jnp.ceil(c * num_samples - u0).astype(jnp.int32)
+    first = jnp.where(end > first, first, num_samples)  # items drawn zero times write nothing
+    owner = jnp.zeros((num_samples,), jnp.int32).at[first].max(
+        jnp.arange(weights.shape[0], dtype=jnp.int32), mode="drop"
+    )
+    return jax.lax.cummax(owner)
+
+
+def birth(dynamic_birth, noise: StepNoise, params: FilterParams):
+    """Newborn particles carrying the newborn dynamic mass.
+
+    Args:
+      dynamic_birth: ``(H, W)`` newborn dynamic mass.
+    Returns:
+      ``(Particles (N_b,), placed (H, W) bool)``: ``placed`` marks the cells whose birth mass
+      the newborn particles carry exactly (cells that drew at least one particle).
+    """
+    grid = params.grid
+    flat_birth = dynamic_birth.reshape(-1)
+    cell = systematic_indices(flat_birth, params.num_birth_particles, noise.birth_u0)
+    per_cell = jax.ops.segment_sum(jnp.ones_like(cell, jnp.float32), cell, grid.num_cells)
+    total = jnp.sum(flat_birth)
+    weight = jnp.where(total > 0, flat_birth[cell] / jnp.maximum(per_cell[cell], 1.0), 0.0)
+    center = grid.flat_to_center(cell)
+    x = center[:, 0] + (0.5 - noise.birth_offset[:, 0]) * grid.resolution_m
+    y = center[:, 1] + (0.5 - noise.birth_offset[:, 1]) * grid.resolution_m
+    v = noise.birth_velocity * params.birth_velocity_std_mps
+    speed = jnp.hypot(v[:, 0], v[:, 1])
+    v = v * jnp.minimum(1.0, params.max_speed_mps / jnp.maximum(speed, _TINY))[:, None]
+    placed = (per_cell.reshape(grid.shape) > 0) & (total > 0)
+    return Particles(x, y, v[:, 0], v[:, 1], weight), placed
+
+
+def resample(particles: Particles, num_particles: int, u0) -> Particles:
+    """Systematic resampling to ``num_particles`` particles of equal weight (total mass kept)."""
+    idx = systematic_indices(particles.weight, num_particles, u0)
+    total = jnp.sum(particles.weight)
+    # One row gather from a materialised (M, 4) array: gathering the four fields separately
+    # made XLA fuse (and recompute) their producers into each gather, ~5 ms each at 2^18.
+    stacked = jax.lax.optimization_barrier(jnp.stack([particles.x, particles.y, particles.vx, particles.vy], 1))
+    drawn = stacked[idx]
+    weight = jnp.full((num_particles,), total / num_particles, jnp.float32)
+    return Particles(drawn[:, 0], drawn[:, 1], drawn[:, 2], drawn[:, 3], weight)
+
+
+def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: FilterParams, noise: StepNoise):
+    """One filter step with given random numbers. Deterministic; see `step`."""
+    evidence, sensor_diag = inverse_sensor_model(points, mask, sensor_pose, params)
+    dt, dt_invalid = sanitize_dt(dt)
+    pred = predict(state, dt, noise, params)
+    post = update(pred, evidence, params)
+
+    persistent = pred.particles._replace(
+        weight=pred.particles.weight * post.particle_factor.reshape(-1)[pred.cell]
+    )
+    newborn, placed = birth(post.dynamic_birth, noise, params)
+    placed_birth = jnp.where(placed, post.dynamic_birth, 0.0)
+    unplaced_birth = post.dynamic_birth - placed_birth
+    dynamic = jnp.clip(post.dynamic_persistent + placed_birth, 0.0, 1.0)
+    static = post.static + unplaced_birth
+    free = post.free
+    unknown = jnp.clip(1.0 - free - static - dynamic, 0.0, 1.0)
+
+    both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), persistent, newborn)
+    particles = resample(both, params.num_particles, noise.resample_u0)
+    new_state = FilterState(free, static, dynamic, unknown, particles)
+    diagnostics = StepDiagnostics(
+        sensor=sensor_diag,
+        dt_invalid=dt_invalid,
+        particles_left_grid=pred.left_grid,
+        particles_nonfinite=pred.nonfinite,
+        newborn_mass=jnp.sum(placed_birth),
+        unplaced_birth_mass=jnp.sum(unplaced_birth),
+        dynamic_mass=jnp.sum(dynamic),
+    )
+    return new_state, diagnostics
+
+
+@jax.jit
+def step(state: FilterState, points, mask, sensor_pose, dt, params: FilterParams, key):
+    """One filter step: evidence of a scan, then predict / update / birth / resample.
+
+    Args:
+      state: `FilterState` with ``(H, W)`` grids and ``(N,)`` particles.
+      points: ``(P, 3)`` float32 lidar points in the sensor frame, padded to a static P.
+      mask: ``(P,)`` bool, True for real points.
+      sensor_pose: ``(4, 4)`` float32 sensor -> grid frame transform at the scan time.
+      dt: scalar seconds since the previous step (NaN/negative -> 0, flagged).
+      params: `FilterParams` (static shape fields; float fields traced).
+      key: a JAX PRNG key.
+    Returns:
+      ``(new_state, StepDiagnostics)``.
+    """
+    return step_with_noise(state, points, mask, sensor_pose, dt, params, draw_step_noise(key, params))
+
+
+def dogm_image(state: FilterState):
+    """The paper's DOGM image ``(H, W, 3)`` float32: channels ``[unknown, dynamic, static]``."""
+    return jnp.stack([state.unknown, state.dynamic, state.static], axis=-1)
+
+
+def occupancy(state: FilterState):
+    """Occupied probability ``(H, W)``: static + dynamic."""
+    return state.static + state.dynamic
+
+
+def velocity_field(state: FilterState, params: FilterParams):
+    """Per-cell mean and covariance of the velocity of the dynamic mass.
+
+    Returns:
+      ``(mean, cov)``: ``(H, W, 2)`` m/s ``(vx, vy)`` in the grid frame and ``(H, W, 3)``
+      ``(var_x, cov_xy, var_y)``; zero in cells without particles.
+    """
+    grid = params.grid
+    p = state.particles
+    cell, inside = grid.flat_index(jnp.stack([p.x, p.y], -1))
+    w = jnp.where(inside, p.weight, 0.0)
+    moments = jnp.stack([w, w * p.vx, w * p.vy, w * p.vx * p.vx, w * p.vx * p.vy, w * p.vy * p.vy], -1)
+    sums = jax.ops.segment_sum(moments, cell, grid.num_cells).reshape(grid.shape + (6,))
+    total = sums[..., 0]
+    has = total > _TINY
+    inv = jnp.where(has, 1.0 / jnp.maximum(total, _TINY), 0.0)
+    mean = sums[..., 1:3] * inv[..., None]
+    second = sums[..., 3:6] * inv[..., None]
+    var_x = jnp.maximum(second[..., 0] - mean[..., 0] ** 2, 0.0)
+    cov_xy = second[..., 1] - mean[..., 0] * mean[..., 1]
+    var_y = jnp.maximum(second[..., 2] - mean[..., 1] ** 2, 0.0)
+    cov = jnp.where(has[..., None], jnp.stack([var_x, cov_xy, var_y], -1), 0.0)
+    return mean, cov
+
+
+class StepOutput(NamedTuple):
+    """What `run` records per step."""
+
+    image: jax.Array  # (H, W, 3) dogm_image
+    velocity: jax.Array | None  # (H, W, 2) mean velocity, if requested
+    diagnostics: StepDiagnostics
+
+
+@functools.partial(jax.jit, static_argnames=("with_velocity",))
+def run(state: FilterState, points, mask, sensor_poses, dts, params: FilterParams, key, *, with_velocity: bool = False):
+    """Run the filter over a sequence with `lax.scan`.
+
+    Args:
+      state: initial `FilterState` (e.g. `init(params)`).
+      points: ``(T, P, 3)`` scans in the sensor frame; mask: ``(T, P)``.
+      sensor_poses: ``(T, 4, 4)`` sensor -> grid transforms; dts: ``(T,)`` seconds since the
+        previous scan (the first one is usually 0).
+      params: `FilterParams`; key: PRNG key (split once per step).
+      with_velocity: also record the mean velocity field of every step.
+    Returns:
+      ``(final_state, StepOutput)`` with leading axis T on every output.
+    """
+    keys = jax.random.split(key, dts.shape[0])
+
+    def body(carry, inputs):
+        pts, msk, pose, dt, k = inputs
+        new, diag = step_with_noise(carry, pts, msk, pose, dt, params, draw_step_noise(k, params))
+        velocity = velocity_field(new, params)[0] if with_velocity else None
+        return new, StepOutput(dogm_image(new), velocity, diag)
+
+    return jax.lax.scan(body, state, (points, mask, sensor_poses, dts, keys))

@@ -1,0 +1,149 @@
+"""`FilterParams`: every parameter of the DOGM filter, validated, in SI units.
+
+`FilterParams` is a pytree: the float parameters are leaves (changing them does not recompile a
+jitted step) and the shape-defining ones (grid, particle counts, azimuth bins, the no-return
+policy) are static metadata. Pass it to `vmap` with ``in_axes=None``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+
+from dogm_jax.grid import GridSpec
+
+_STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free")
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterParams:
+    """Parameters of the DOGM filter (the inverse sensor model and the four-state filter).
+
+    Grid and sampling (static: they fix array shapes):
+      grid: the `GridSpec` the filter runs on (the sequence's allo-centric frame).
+      num_particles: particles carrying the velocity distribution of the dynamic mass (N).
+      num_birth_particles: newborn particles drawn each step where dynamic mass appears (N_b).
+      num_azimuth_bins: azimuth bins of the polar inverse sensor model over 360 degrees.
+      no_return_is_free: an azimuth bin without any return is free up to ``max_range_m`` (True)
+        or unknown (False, the default: no return usually means the beams saw nothing at all).
+
+    Inverse sensor model (Dempster-Shafer masses of the measurement; see `sensor.py`):
+      min_range_m / max_range_m: returns outside ``[min, max]`` (horizontal range from the
+        sensor) are ignored; cells beyond ``max_range_m`` get no evidence.
+      ground_max_height_m: points at or below this height (grid frame z) are ground returns:
+        they carry free evidence along their ray but are not obstacles.
+      obstacle_max_height_m: points above this height (overhangs, canopies) are ignored.
+      hit_range_std_m: standard deviation of the occupied evidence around a hit, along the ray.
+      occupied_mass: occupied mass of the measurement at a hit, in (0, 1).
+      free_mass_near / free_mass_far: free mass of a traversed cell at range 0 and at
+        ``max_range_m`` (linear in between), in (0, 1).
+
+    Four-state filter:
+      ageing_time_constant_s: information ages toward unknown: each step keeps a fraction
+        ``exp(-dt / tau)`` of the free, static and dynamic masses (> 0).
+      velocity_noise_mps_per_sqrt_s: velocity random walk of the particles, std per sqrt(second).
+      position_noise_m_per_sqrt_s: position jitter of the particles, std per sqrt(second).
+      birth_velocity_std_mps: std of each velocity component of newborn particles.
+      max_speed_mps: newborn velocities are clipped to this speed (> 0).
+      unknown_birth_dynamic_fraction: share of the occupancy newly seen in unknown space that is
+        born dynamic (the rest is born static), in [0, 1].
+      unknown_birth_prior_mass: where a cell already holds occupied mass, occupancy re-observed
+        out of its unknown mass is split like that mass, S:D; this prior mass (> 0) of ratio
+        ``unknown_birth_dynamic_fraction`` is mixed in, so an empty cell uses the prior alone.
+      appearance_dynamic_fraction: share of the occupancy appearing where free space was
+        predicted that is born dynamic (the rest is born static), in [0, 1]. This conflict is the
+        signature of a moving object.
+    """
+
+    grid: GridSpec = dataclasses.field(default_factory=GridSpec.paper)
+    num_particles: int = 2**18
+    num_birth_particles: int = 2**15
+    num_azimuth_bins: int = 720
+    no_return_is_free: bool = False
+
+    min_range_m: float = 1.0
+    max_range_m: float = 70.0
+    ground_max_height_m: float = 0.3
+    obstacle_max_height_m: float = 3.0
+    hit_range_std_m: float = 0.15
+    occupied_mass: float = 0.9
+    free_mass_near: float = 0.7
+    free_mass_far: float = 0.3
+
+    ageing_time_constant_s: float = 2.0
+    velocity_noise_mps_per_sqrt_s: float = 2.0
+    position_noise_m_per_sqrt_s: float = 0.2
+    birth_velocity_std_mps: float = 8.0
+    max_speed_mps: float = 30.0
+    unknown_birth_dynamic_fraction: float = 0.1
+    unknown_birth_prior_mass: float = 0.1
+    appearance_dynamic_fraction: float = 0.9
+    vacated_free_fraction: float = 0.5
+    birth_probability: float = 0.02
+
+    def __post_init__(self):
+        # Leaves become tracers inside jit/vmap; only concrete Python values are checked.
+        if not isinstance(self.grid, GridSpec):
+            raise ValueError(f"FilterParams.grid must be a GridSpec, got {type(self.grid).__name__}")
+        for name in ("num_particles", "num_birth_particles", "num_azimuth_bins"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"FilterParams.{name} must be a positive integer, got {value!r}")
+        if self.num_azimuth_bins < 8:
+            raise ValueError(f"FilterParams.num_azimuth_bins must be >= 8, got {self.num_azimuth_bins}")
+        if not isinstance(self.no_return_is_free, bool):
+            raise ValueError("FilterParams.no_return_is_free must be a bool")
+        open_unit = ("occupied_mass", "free_mass_near", "free_mass_far", "birth_probability")
+        closed_unit = ("unknown_birth_dynamic_fraction", "appearance_dynamic_fraction", "vacated_free_fraction")
+        positive = ("max_range_m", "hit_range_std_m", "ageing_time_constant_s", "max_speed_mps", "unknown_birth_prior_mass")
+        non_negative = (
+            "min_range_m",
+            "velocity_noise_mps_per_sqrt_s",
+            "position_noise_m_per_sqrt_s",
+            "birth_velocity_std_mps",
+        )
+        for name in open_unit + closed_unit + positive + non_negative + (
+            "ground_max_height_m",
+            "obstacle_max_height_m",
+        ):
+            value = getattr(self, name)
+            if not _is_concrete_number(value):
+                continue
+            if not math.isfinite(value):
+                raise ValueError(f"FilterParams.{name} must be finite, got {value}")
+            if name in open_unit and not 0.0 < value < 1.0:
+                raise ValueError(f"FilterParams.{name} is a probability mass and must be in (0, 1), got {value}")
+            if name in closed_unit and not 0.0 <= value <= 1.0:
+                raise ValueError(f"FilterParams.{name} is a fraction and must be in [0, 1], got {value}")
+            if name in positive and not value > 0.0:
+                raise ValueError(f"FilterParams.{name} must be > 0, got {value}")
+            if name in non_negative and not value >= 0.0:
+                raise ValueError(f"FilterParams.{name} must be >= 0, got {value}")
+        if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
+            if self.min_range_m >= self.max_range_m:
+                raise ValueError(
+                    f"FilterParams.min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
+                )
+        if _is_concrete_number(self.ground_max_height_m) and _is_concrete_number(self.obstacle_max_height_m):
+            if self.ground_max_height_m >= self.obstacle_max_height_m:
+                raise ValueError(
+                    f"FilterParams.ground_max_height_m ({self.ground_max_height_m}) must be below "
+                    f"obstacle_max_height_m ({self.obstacle_max_height_m})"
+                )
+
+    def replace(self, **changes) -> "FilterParams":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _is_concrete_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+jax.tree_util.register_dataclass(
+    FilterParams,
+    data_fields=[f.name for f in dataclasses.fields(FilterParams) if f.name not in _STATIC_FIELDS],
+    meta_fields=list(_STATIC_FIELDS),
+)

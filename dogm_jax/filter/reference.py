@@ -1,0 +1,168 @@
+"""A plain NumPy version of the DOGM filter step: the test oracle and the benchmark peer.
+
+It follows `dogm.py` equation by equation, written for reading rather than speed (but without
+per-particle Python loops, so it is a fair benchmark peer). It consumes the same `StepNoise` as
+the JAX step, so both can be compared on identical random numbers. Arrays are float32 like the
+JAX version; NumPy's sequential sums differ from XLA's only by rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dogm_jax.filter.dogm import FilterState, Particles, StepNoise
+from dogm_jax.filter.params import FilterParams
+
+f32 = np.float32
+
+
+def _np(tree):
+    """Convert the leaves of a NamedTuple (nested) to numpy."""
+    if isinstance(tree, tuple) and hasattr(tree, "_fields"):
+        return type(tree)(*[_np(v) for v in tree])
+    return np.asarray(tree)
+
+
+def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
+    """``(occupied, free)`` evidence masses, each ``(H, W)`` float32. See `sensor.py`."""
+    grid = params.grid
+    points = np.asarray(points, f32)
+    pose = np.asarray(sensor_pose, f32)
+    if not np.all(np.isfinite(pose)):
+        pose, mask = np.eye(4, dtype=f32), np.zeros_like(mask)
+    valid = np.asarray(mask, bool) & np.all(np.isfinite(points), axis=1)
+    xyz = np.where(valid[:, None], points, f32(0)) @ pose[:3, :3].T + pose[:3, 3]
+    sx, sy = pose[0, 3], pose[1, 3]
+    rng = np.hypot(xyz[:, 0] - sx, xyz[:, 1] - sy)
+    used = valid & (rng >= params.min_range_m) & (rng <= params.max_range_m)
+    ground = used & (xyz[:, 2] <= params.ground_max_height_m)
+    obstacle = used & ~ground & (xyz[:, 2] <= params.obstacle_max_height_m)
+
+    bins = params.num_azimuth_bins
+
+    def azimuth_bin(dx, dy):
+        b = np.floor((np.arctan2(dy, dx) + f32(np.pi)) * f32(bins / (2 * np.pi))).astype(np.int64)
+        return np.clip(b, 0, bins - 1)
+
+    point_bin = azimuth_bin(xyz[:, 0] - sx, xyz[:, 1] - sy)
+    r_hit = np.full(bins, np.inf, f32)
+    np.minimum.at(r_hit, point_bin[obstacle], rng[obstacle])
+    r_ground = np.zeros(bins, f32)
+    np.maximum.at(r_ground, point_bin[ground], rng[ground])
+    has_hit = np.isfinite(r_hit)
+    no_return = params.max_range_m if params.no_return_is_free else 0.0
+    r_reach = np.where(has_hit, r_hit, np.where(r_ground > 0, r_ground, f32(no_return)))
+
+    cx, cy = grid.cell_centers(np)
+    dx, dy = cx - sx, cy - sy
+    cell_range = np.hypot(dx, dy)
+    cell_bin = azimuth_bin(dx, dy)
+    in_range = cell_range <= params.max_range_m
+    z = (cell_range - np.where(has_hit, r_hit, 0)[cell_bin]) / f32(params.hit_range_std_m)
+    g = np.where(has_hit[cell_bin] & in_range, np.exp(f32(-0.5) * z * z), f32(0))
+    frac = np.clip(cell_range / f32(params.max_range_m), 0, 1)
+    free_at_range = f32(params.free_mass_near) + f32(params.free_mass_far - params.free_mass_near) * frac
+    free = np.where((cell_range < r_reach[cell_bin]) & in_range, free_at_range * (1 - g), f32(0))
+    occupied = f32(params.occupied_mass) * g
+    flat, inside = grid.flat_index(xyz[:, :2])
+    hit_cells = np.zeros(grid.num_cells, bool)
+    hit_cells[flat[obstacle & inside]] = True
+    occupied = np.where(hit_cells.reshape(grid.shape), f32(params.occupied_mass), occupied)
+    free = np.minimum(free, 1 - occupied)
+    return occupied.astype(f32), free.astype(f32)
+
+
+def systematic_indices(weights, num_samples, u0):
+    """Item j is copied ``count_j`` times, ``count_j = #{k : (k + u0) / n in [c_{j-1}, c_j)}``."""
+    cumulative = np.cumsum(np.asarray(weights, f32), dtype=f32)
+    total = cumulative[-1]
+    c = np.where(cumulative >= total, f32(1), cumulative / max(total, f32(1e-12))).astype(f32)
+    c_prev = np.concatenate([[f32(0)], c[:-1]])
+    counts = np.ceil(c * f32(num_samples) - f32(u0)) - np.ceil(c_prev * f32(num_samples) - f32(u0))
+    idx = np.repeat(np.arange(len(c)), np.maximum(counts, 0).astype(np.int64))
+    return idx[:num_samples] if len(idx) >= num_samples else np.pad(idx, (0, num_samples - len(idx)), mode="edge")
+
+
+def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: FilterParams, noise: StepNoise):
+    """One filter step in NumPy. Returns the new `FilterState` (numpy leaves)."""
+    state, noise = _np(state), _np(noise)
+    grid = params.grid
+    num_cells = grid.num_cells
+    m_occ, m_free = inverse_sensor_model(points, mask, sensor_pose, params)
+
+    dt = f32(dt) if np.isfinite(dt) and dt >= 0 else f32(0)
+
+    # --- predict ---
+    keep = np.exp(-dt / f32(params.ageing_time_constant_s))
+    p = state.particles
+    sig_v = f32(params.velocity_noise_mps_per_sqrt_s) * np.sqrt(dt)
+    sig_p = f32(params.position_noise_m_per_sqrt_s) * np.sqrt(dt)
+    vx = p.vx + sig_v * noise.velocity[:, 0]
+    vy = p.vy + sig_v * noise.velocity[:, 1]
+    x = p.x + f32(0.5) * (p.vx + vx) * dt + sig_p * noise.position[:, 0]
+    y = p.y + f32(0.5) * (p.vy + vy) * dt + sig_p * noise.position[:, 1]
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(vx) & np.isfinite(vy)
+        cell, inside = grid.flat_index(np.stack([np.where(finite, x, 0), np.where(finite, y, 0)], -1))
+    alive = (p.weight > 0) & finite & inside
+    weight = np.where(alive, p.weight * keep, f32(0))
+    cell = np.where(alive, cell, 0)
+    dynamic_raw = np.bincount(cell, weights=weight, minlength=num_cells).astype(f32).reshape(grid.shape)
+    dynamic = np.minimum(dynamic_raw, f32(1))
+    cap = np.where(dynamic_raw > 1, dynamic / np.maximum(dynamic_raw, f32(1e-12)), f32(1))
+    vacated = np.maximum(keep * state.dynamic - dynamic, f32(0))
+    free, static = keep * state.free + f32(params.vacated_free_fraction) * vacated, keep * state.static
+    fs = free + static
+    scale = np.where(fs > 1 - dynamic, (1 - dynamic) / np.maximum(fs, f32(1e-12)), f32(1))
+    free, static = free * scale, static * scale
+    unknown = np.clip(1 - free - static - dynamic, 0, 1)
+
+    # --- update ---
+    m_unknown = np.clip(1 - m_occ - m_free, 0, 1)
+    gamma = f32(params.appearance_dynamic_fraction)
+    kappa = f32(params.unknown_birth_prior_mass)
+    beta = (dynamic + f32(params.unknown_birth_dynamic_fraction) * kappa) / (static + dynamic + kappa)
+    norm = 1 / (1 - (static + dynamic) * m_free)
+    confirmed = (1 - m_free) * norm
+    new_occupancy = m_occ * norm
+    post_free = (free * (1 - m_occ) + unknown * m_free) * norm
+    post_static = static * confirmed + ((1 - beta) * unknown + (1 - gamma) * free) * new_occupancy
+    new_dynamic = (beta * unknown + gamma * free) * new_occupancy
+    explained_per_mass = new_dynamic / (dynamic + f32(params.birth_probability) * (1 - dynamic))
+    dynamic_persistent = dynamic * confirmed + dynamic * explained_per_mass
+    dynamic_birth = new_dynamic - dynamic * explained_per_mass
+    persistent_weight = weight * (cap * (confirmed + explained_per_mass)).reshape(-1)[cell]
+
+    # --- birth ---
+    flat_birth = dynamic_birth.reshape(-1)
+    born_cell = systematic_indices(flat_birth, params.num_birth_particles, noise.birth_u0)
+    per_cell = np.bincount(born_cell, minlength=num_cells)
+    total_birth = flat_birth.sum(dtype=f32)
+    born_weight = np.where(total_birth > 0, flat_birth[born_cell] / np.maximum(per_cell[born_cell], 1), 0).astype(f32)
+    center = grid.flat_to_center(born_cell, np)
+    born_x = center[:, 0] + (f32(0.5) - noise.birth_offset[:, 0]) * f32(grid.resolution_m)
+    born_y = center[:, 1] + (f32(0.5) - noise.birth_offset[:, 1]) * f32(grid.resolution_m)
+    v = noise.birth_velocity * f32(params.birth_velocity_std_mps)
+    speed = np.hypot(v[:, 0], v[:, 1])
+    v = v * np.minimum(f32(1), f32(params.max_speed_mps) / np.maximum(speed, f32(1e-12)))[:, None]
+    placed = (per_cell.reshape(grid.shape) > 0) & (total_birth > 0)
+    placed_birth = np.where(placed, dynamic_birth, f32(0))
+    new_dynamic = np.clip(dynamic_persistent + placed_birth, 0, 1)
+    new_static = post_static + (dynamic_birth - placed_birth)
+    new_unknown = np.clip(1 - post_free - new_static - new_dynamic, 0, 1)
+
+    # --- resample ---
+    all_x = np.concatenate([np.where(alive, x, 0), born_x])
+    all_y = np.concatenate([np.where(alive, y, 0), born_y])
+    all_vx = np.concatenate([np.where(alive, vx, 0), v[:, 0]])
+    all_vy = np.concatenate([np.where(alive, vy, 0), v[:, 1]])
+    all_w = np.concatenate([persistent_weight, born_weight]).astype(f32)
+    idx = systematic_indices(all_w, params.num_particles, noise.resample_u0)
+    n = params.num_particles
+    particles = Particles(
+        all_x[idx].astype(f32), all_y[idx].astype(f32), all_vx[idx].astype(f32), all_vy[idx].astype(f32),
+        np.full(n, all_w.sum(dtype=f32) / f32(n), f32),
+    )
+    return FilterState(
+        post_free.astype(f32), new_static.astype(f32), new_dynamic.astype(f32), new_unknown.astype(f32), particles
+    )

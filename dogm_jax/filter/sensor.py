@@ -1,0 +1,149 @@
+"""Inverse sensor model: a 3D point cloud -> per-cell occupancy evidence.
+
+The evidence is a Dempster-Shafer mass per cell over {free, occupied} with the rest on "unknown":
+``occupied + free <= 1``. It is built in polar coordinates around the sensor:
+
+1. Points go from the sensor frame into the grid frame. Invalid points (masked, NaN/inf, outside
+   ``[min_range_m, max_range_m]``) are dropped and counted. Points at or below
+   ``ground_max_height_m`` are ground returns; points above ``obstacle_max_height_m`` are ignored;
+   the rest are obstacle hits.
+2. Per azimuth bin: ``r_hit`` = nearest obstacle hit; ``r_reach`` = how far the beams provably
+   travelled: ``r_hit`` where there is a hit, else the farthest ground return (else
+   ``max_range_m`` if ``no_return_is_free``, else 0).
+3. Per cell at range ``r`` in bin ``b``, with ``g = exp(-(r - r_hit)^2 / (2 sigma^2))``:
+   occupied mass ``occupied_mass * g``; free mass ``free(r) * (1 - g)`` if ``r < r_reach``
+   (``free(r)`` linear from ``free_mass_near`` to ``free_mass_far`` at ``max_range_m``); behind the
+   hit and beyond range the cell stays unknown.
+4. Every obstacle point also marks its own cell occupied (``occupied_mass``), so objects are as
+   sharp as the points, whatever the azimuth bin width.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dogm_jax.filter.params import FilterParams
+
+
+class Evidence(NamedTuple):
+    """Measurement masses per cell, each ``(H, W)`` float32, ``occupied + free <= 1``."""
+
+    occupied: jax.Array
+    free: jax.Array
+
+
+class SensorDiagnostics(NamedTuple):
+    """What happened to the points of one scan (int32 scalars)."""
+
+    points_used: jax.Array  # valid, in range: ground + obstacle
+    points_obstacle: jax.Array
+    points_ground: jax.Array
+    points_above: jax.Array  # above obstacle_max_height_m, ignored
+    points_nonfinite: jax.Array  # NaN/inf coordinates (of those the mask kept)
+    points_out_of_range: jax.Array  # outside [min_range_m, max_range_m]
+    points_obstacle_outside_grid: jax.Array  # obstacle hits outside the grid (still occlude)
+    pose_invalid: jax.Array  # 1 if the sensor pose was non-finite (scan dropped)
+
+
+def classify_points(points, mask, sensor_pose, params: FilterParams):
+    """Move points into the grid frame and sort them into ground / obstacle / dropped.
+
+    Args:
+      points: ``(N, 3)`` float, sensor frame, metres (padded; padding is masked out).
+      mask: ``(N,)`` bool, True for real points.
+      sensor_pose: ``(4, 4)`` sensor -> grid frame transform.
+      params: filter parameters.
+    Returns:
+      ``(xyz, rng, is_ground, is_obstacle, sensor_xy, diagnostics)``: grid-frame points
+      ``(N, 3)`` (zeros where invalid), horizontal range ``(N,)``, two ``(N,)`` bool masks,
+      sensor position ``(2,)`` and a `SensorDiagnostics` (its outside-grid count filled in later).
+    """
+    points = jnp.asarray(points, jnp.float32)
+    sensor_pose = jnp.asarray(sensor_pose, jnp.float32)
+    pose_ok = jnp.all(jnp.isfinite(sensor_pose))
+    pose = jnp.where(pose_ok, sensor_pose, jnp.eye(4, dtype=jnp.float32))
+    finite = jnp.all(jnp.isfinite(points), axis=-1)
+    kept = mask & pose_ok
+    valid = kept & finite
+    xyz = jnp.where(valid[:, None], points, 0.0) @ pose[:3, :3].T + pose[:3, 3]
+    sensor_xy = pose[:2, 3]
+    rng = jnp.hypot(xyz[:, 0] - sensor_xy[0], xyz[:, 1] - sensor_xy[1])
+    in_range = (rng >= params.min_range_m) & (rng <= params.max_range_m)
+    used = valid & in_range
+    is_ground = used & (xyz[:, 2] <= params.ground_max_height_m)
+    is_above = used & (xyz[:, 2] > params.obstacle_max_height_m)
+    is_obstacle = used & ~is_ground & ~is_above
+    count = lambda m: jnp.sum(m, dtype=jnp.int32)
+    diagnostics = SensorDiagnostics(
+        points_used=count(is_ground | is_obstacle),
+        points_obstacle=count(is_obstacle),
+        points_ground=count(is_ground),
+        points_above=count(is_above),
+        points_nonfinite=count(kept & ~finite),
+        points_out_of_range=count(valid & ~in_range),
+        points_obstacle_outside_grid=jnp.int32(0),
+        pose_invalid=(~pose_ok).astype(jnp.int32),
+    )
+    return xyz, rng, is_ground, is_obstacle, sensor_xy, diagnostics
+
+
+def azimuth_bin(dx, dy, num_bins: int):
+    """Azimuth bin in ``[0, num_bins)`` of direction ``(dx, dy)`` (any matching shapes)."""
+    azimuth = jnp.arctan2(dy, dx)  # [-pi, pi]
+    b = jnp.floor((azimuth + jnp.pi) * (num_bins / (2.0 * jnp.pi))).astype(jnp.int32)
+    return jnp.clip(b, 0, num_bins - 1)
+
+
+def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
+    """Occupancy evidence of one scan.
+
+    Args:
+      points: ``(N, 3)`` float32 points in the sensor frame (padded to a static N).
+      mask: ``(N,)`` bool validity of the points.
+      sensor_pose: ``(4, 4)`` sensor -> grid frame transform.
+      params: `FilterParams`.
+    Returns:
+      ``(Evidence, SensorDiagnostics)``; the evidence arrays are ``(H, W)`` float32.
+    """
+    grid = params.grid
+    num_bins = params.num_azimuth_bins
+    xyz, rng, is_ground, is_obstacle, sensor_xy, diag = classify_points(points, mask, sensor_pose, params)
+
+    point_bin = azimuth_bin(xyz[:, 0] - sensor_xy[0], xyz[:, 1] - sensor_xy[1], num_bins)
+    inf = jnp.float32(jnp.inf)
+    r_hit = jax.ops.segment_min(jnp.where(is_obstacle, rng, inf), point_bin, num_bins)
+    r_ground = jax.ops.segment_max(jnp.where(is_ground, rng, 0.0), point_bin, num_bins)
+    has_hit = r_hit < inf
+    no_return_reach = params.max_range_m if params.no_return_is_free else 0.0
+    has_ground = r_ground > 0.0
+    r_reach = jnp.where(has_hit, r_hit, jnp.where(has_ground, r_ground, no_return_reach))
+
+    cx, cy = grid.cell_centers()
+    dx, dy = cx - sensor_xy[0], cy - sensor_xy[1]
+    cell_range = jnp.hypot(dx, dy)  # (H, W)
+    cell_bin = azimuth_bin(dx, dy, num_bins)
+    cell_hit = jnp.take(jnp.where(has_hit, r_hit, 0.0), cell_bin)
+    cell_has_hit = jnp.take(has_hit, cell_bin)
+    cell_reach = jnp.take(r_reach, cell_bin)
+
+    in_range = cell_range <= params.max_range_m
+    z = (cell_range - cell_hit) / params.hit_range_std_m
+    g = jnp.where(cell_has_hit & in_range, jnp.exp(-0.5 * z * z), 0.0)
+    frac = jnp.clip(cell_range / params.max_range_m, 0.0, 1.0)
+    free_at_range = params.free_mass_near + (params.free_mass_far - params.free_mass_near) * frac
+    traversed = (cell_range < cell_reach) & in_range
+    free = jnp.where(traversed, free_at_range * (1.0 - g), 0.0)
+    occupied = params.occupied_mass * g
+
+    # Splat the obstacle points into their own cells.
+    flat, inside = grid.flat_index(xyz[:, :2])
+    hit_cell = jax.ops.segment_max((is_obstacle & inside).astype(jnp.float32), flat, grid.num_cells)
+    hit_cell = hit_cell.reshape(grid.shape) > 0
+    occupied = jnp.where(hit_cell, params.occupied_mass, occupied)
+    free = jnp.minimum(free, 1.0 - occupied)
+
+    diag = diag._replace(points_obstacle_outside_grid=jnp.sum(is_obstacle & ~inside, dtype=jnp.int32))
+    return Evidence(occupied=occupied.astype(jnp.float32), free=free.astype(jnp.float32)), diag

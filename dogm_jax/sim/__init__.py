@@ -1,0 +1,1 @@
+"""The built-in simulated data source: lidar ray casting and synthetic scenes."""

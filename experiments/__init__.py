@@ -1,0 +1,1 @@
+"""Experiment scripts (run with ``python -m experiments.<name>`` from the repository root)."""

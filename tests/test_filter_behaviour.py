@@ -1,0 +1,93 @@
+"""The filter's behaviour on scenes with known truth: walls, a crossing car, a parked car."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import box_world
+from dogm_jax import geometry
+from dogm_jax.filter import init, run, velocity_field
+
+FREE, STATIC, DYNAMIC, UNKNOWN = range(4)
+
+
+def dominant(state):
+    """(H, W) index of the largest of the four masses."""
+    return np.asarray(jnp.argmax(jnp.stack([state.free, state.static, state.dynamic, state.unknown]), axis=0))
+
+
+def run_scene(params, seq, seed=1):
+    final, out = run(init(params), seq.points, seq.mask, seq.sensor_poses, seq.dts, params, jax.random.key(seed))
+    return final, out
+
+
+def test_static_wall_becomes_static_with_free_space_before_and_unknown_behind(small_params, simulate_small):
+    grid = small_params.grid
+    # A 0.6 m thick, 3 m high wall across the field 15 m ahead, y in [-10, 10].
+    seq = simulate_small(box_world((15.3, 0.0, 0.0, 0.6, 20.0, 3.0, 0.0, 0.0)), 10)
+    final, _ = run_scene(small_params, seq)
+    dom = dominant(final)
+    x, y = (np.asarray(a) for a in grid.cell_centers())
+    lateral = np.abs(y) < 8.0
+    # The sensor sees the wall's front face, x in [15.0, 15.2]: 1-2 cells.
+    wall = (x > 14.95) & (x < 15.2) & lateral
+    between = (x > 3.0) & (x < 14.0) & lateral
+    behind = (x > 16.5) & (x < 24.0) & (np.abs(y) < 6.0)
+    frac = lambda region, state: float(np.mean(dom[region] == state))
+    wall_static, between_free, behind_unknown = frac(wall, STATIC), frac(between, FREE), frac(behind, UNKNOWN)
+    print(f"wall static-dominant {wall_static:.3f}, free before {between_free:.3f}, unknown behind {behind_unknown:.3f}")
+    assert wall_static > 0.9
+    assert between_free > 0.95
+    assert behind_unknown > 0.95
+
+
+def observed_car_cells(params, seq, final):
+    """Cells inside the car's final box with occupied mass > 0.3: static, dynamic masses there."""
+    inside = np.asarray(geometry.box_masks(params.grid, jnp.asarray(seq.boxes[-1][:1, :5]))[0])
+    static, dynamic = np.asarray(final.static), np.asarray(final.dynamic)
+    cells = inside & (static + dynamic > 0.3)
+    return cells, static[cells], dynamic[cells]
+
+
+def velocity_error(params, final, cells, truth):
+    mean, _ = velocity_field(final, params)
+    weights = np.asarray(final.dynamic)[cells]
+    estimate = (np.asarray(mean)[cells] * weights[:, None]).sum(0) / weights.sum()
+    return estimate, float(np.hypot(*(estimate - np.asarray(truth))))
+
+
+# "Dynamic-dominant" here: of the occupied mass, the dynamic part is the larger (D > S). Unknown
+# and free compete with occupancy itself near a car's edges, which is not what is tested here.
+@pytest.mark.parametrize(
+    "name, car, velocity, min_dynamic, max_error",
+    [
+        # Driving away along the road: rear face perpendicular to the motion.
+        ("away 5 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (5.0, 0.0), 0.6, 1.5),
+        ("away 8 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (8.0, 0.0), 0.6, 1.5),
+        # Crossing 12 m ahead, long side to the sensor: the visible face slides along itself, so
+        # its velocity is observable only at the ends; measured error ~2.1 m/s after 10 frames.
+        ("crossing 8 m/s", (12.0, 7.0, -np.pi / 2, 4.5, 1.9, 1.6), (0.0, -8.0), 0.8, 3.0),
+    ],
+)
+def test_moving_car_becomes_dynamic_with_its_velocity(small_params, simulate_small, name, car, velocity, min_dynamic, max_error):
+    seq = simulate_small(box_world(car + velocity), 10)
+    final, _ = run_scene(small_params, seq)
+    cells, static, dynamic = observed_car_cells(small_params, seq, final)
+    dynamic_fraction = float(np.mean(dynamic > static))
+    estimate, error = velocity_error(small_params, final, cells, velocity)
+    print(f"{name}: {cells.sum()} observed cells, dynamic-dominant {dynamic_fraction:.2f}, "
+          f"velocity {estimate.round(2)} (error {error:.2f} m/s)")
+    assert cells.sum() >= 15
+    assert dynamic_fraction > min_dynamic
+    assert error < max_error
+
+
+def test_parked_car_becomes_static(small_params, simulate_small):
+    seq = simulate_small(box_world((12.0, 3.0, 0.0, 4.5, 1.9, 1.6, 0.0, 0.0)), 10)
+    final, _ = run_scene(small_params, seq)
+    cells, static, dynamic = observed_car_cells(small_params, seq, final)
+    static_fraction = float(np.mean(static > dynamic))
+    print(f"parked car: {cells.sum()} observed cells, static-dominant {static_fraction:.2f}")
+    assert cells.sum() >= 15
+    assert static_fraction > 0.9

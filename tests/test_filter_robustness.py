@@ -1,0 +1,155 @@
+"""Invariants under hostile input; vmap / jit / NumPy-reference agreement; no retracing."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import box_world
+from dogm_jax.filter import FilterParams, draw_step_noise, init, reference, run, step, step_with_noise
+from dogm_jax.grid import GridSpec
+
+
+def hostile_sequence(seq, num_steps, rng):
+    """Repeat a real scan sequence with NaN/inf points, empty scans, far points, bad dt and poses."""
+    t_src = rng.integers(0, seq.points.shape[0], num_steps)
+    points = seq.points[t_src].copy()
+    mask = seq.mask[t_src].copy()
+    poses = seq.sensor_poses[t_src].copy()
+    dts = np.full(num_steps, 0.1, np.float32)
+    for t in range(num_steps):
+        kind = t % 8
+        if kind == 1:  # NaN and inf points mixed in
+            bad = rng.random(points.shape[1]) < 0.2
+            points[t, bad, rng.integers(0, 3)] = np.nan
+            points[t, rng.random(points.shape[1]) < 0.05, 0] = np.inf
+        elif kind == 2:  # empty scan
+            mask[t] = False
+        elif kind == 3:  # everything beyond range
+            points[t] *= 1e4
+        elif kind == 4:  # huge, NaN, negative and infinite dt
+            dts[t] = rng.choice([1e6, np.nan, -1.0, np.inf, 1e38])
+        elif kind == 5:  # NaN sensor pose
+            poses[t, 0, 3] = np.nan
+        elif kind == 6:  # a burst of steps with dt = 0
+            dts[t] = 0.0
+    return points, mask, poses, dts
+
+
+def test_invariants_hold_over_hundreds_of_hostile_steps(small_params, simulate_small):
+    seq = simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0), (15.0, -6.0, 0.0, 10.0, 0.5, 3.0, 0.0, 0.0)), 10)
+    points, mask, poses, dts = hostile_sequence(seq, 240, np.random.default_rng(0))
+    final, out = run(init(small_params), points, mask, poses, dts, small_params, jax.random.key(0))
+    images = np.asarray(out.image)  # (T, H, W, 3)
+    assert np.all(np.isfinite(images))
+    assert images.min() >= 0.0 and images.max() <= 1.0
+    free = 1.0 - images.sum(-1)
+    assert free.min() >= -1e-5, "free = 1 - (U + D + S) must be non-negative"
+    total = np.stack([final.free, final.static, final.dynamic, final.unknown]).sum(0)
+    np.testing.assert_allclose(np.asarray(total), 1.0, atol=1e-5)
+    for leaf in jax.tree_util.tree_leaves(final):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert np.all(np.asarray(final.particles.weight) >= 0)
+    diag = jax.tree_util.tree_map(np.asarray, out.diagnostics)
+    # Every kind of bad input was seen and counted.
+    assert diag.sensor.points_nonfinite[1::8].min() > 0
+    assert diag.sensor.points_used[2::8].max() == 0
+    assert diag.sensor.points_out_of_range[3::8].min() > 0
+    assert diag.dt_invalid[4::8].sum() >= 0 and diag.dt_invalid.sum() == np.sum(~np.isfinite(dts) | (dts < 0))
+    assert diag.sensor.pose_invalid[5::8].min() == 1
+    # A huge dt ages everything to unknown and moves every particle off the grid.
+    huge = np.nonzero(np.isfinite(dts) & (dts >= 1e6))[0]
+    assert len(huge) > 0
+    assert (diag.particles_left_grid[huge] + diag.particles_nonfinite[huge]).min() > 0
+    # And the filter recovers: the last frames still show the wall as occupied.
+    assert float(np.max(images[-1, ..., 2])) > 0.5
+
+
+def test_vmap_over_a_batch_equals_each_sequence(small_params, simulate_small):
+    seqs = [
+        simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0)), 6),
+        simulate_small(box_world((8.0, -3.0, 0.5, 4.0, 1.8, 1.5, 0.0, 0.0)), 6),
+    ]
+    keys = jax.random.split(jax.random.key(3), 2)
+    stack = lambda name: jnp.stack([getattr(s, name) for s in seqs])
+    batched = jax.jit(jax.vmap(run, in_axes=(None, 0, 0, 0, 0, None, 0)))
+    final_b, out_b = batched(init(small_params), stack("points"), stack("mask"), stack("sensor_poses"), stack("dts"), small_params, keys)
+    for i, s in enumerate(seqs):
+        final_i, out_i = run(init(small_params), s.points, s.mask, s.sensor_poses, s.dts, small_params, keys[i])
+        chex.assert_trees_all_close(jax.tree_util.tree_map(lambda a: a[i], final_b), final_i, atol=1e-5)
+        chex.assert_trees_all_close(out_b.image[i], out_i.image, atol=1e-5)
+
+
+def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_params, simulate_small):
+    """Step by step from the same state and noise, the grids agree.
+
+    float32 sums run in a different order in XLA and NumPy, so a rare discrete decision (a
+    particle exactly on a cell edge, a resampling count at a boundary) can flip. We allow at most
+    0.1% of cells to differ by more than 1e-4 in one step, and 2e-3 in the total masses.
+    """
+    params = small_params
+    seq = simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0), (15.0, -6.0, 0.0, 10.0, 0.5, 3.0, 0.0, 0.0)), 8)
+    jit_step = jax.jit(step_with_noise)
+    state = init(params)
+    for t in range(8):
+        noise = draw_step_noise(jax.random.key(100 + t), params)
+        args = (seq.points[t], seq.mask[t], seq.sensor_poses[t], seq.dts[t], params, noise)
+        ours, _ = jit_step(state, *args)
+        oracle = reference.step_with_noise(state, *args)
+        for name in ("free", "static", "dynamic", "unknown"):
+            a, b = np.asarray(getattr(ours, name)), getattr(oracle, name)
+            assert np.mean(np.abs(a - b) > 1e-4) <= 1e-3, (t, name)
+            assert abs(a.sum() - b.sum()) <= 2e-3 * max(1.0, b.sum()), (t, name)
+        # Particle sets: a flipped resampling count moves a copy between neighbours, so compare
+        # the velocity and position distributions rather than the arrays. The float32 cumulative
+        # weights differ by ~1e-6 between XLA's (tree) and NumPy's (sequential) cumsum, against a
+        # sample spacing of 1/N = 6e-5: a few percent of the N copies may move (1 copy = 2 units
+        # of histogram L1 distance at most).
+        for field, edges in (("vx", np.linspace(-30, 30, 61)), ("x", np.linspace(-5, 25, 61))):
+            h_ours = np.histogram(np.asarray(getattr(ours.particles, field)), edges)[0]
+            h_ref = np.histogram(getattr(oracle.particles, field), edges)[0]
+            assert np.abs(h_ours - h_ref).sum() <= 0.04 * params.num_particles, (t, field)
+        state = ours
+    assert float(np.sum(state.dynamic)) > 1.0  # the comparison covered a state with dynamic mass
+
+
+def test_step_does_not_retrace_across_steps_or_sequences(small_params, simulate_small):
+    seq = simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0)), 6)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def traced_step(state, points, mask, pose, dt, params, key):
+        return step_with_noise(state, points, mask, pose, dt, params, draw_step_noise(key, params))
+
+    state = init(small_params)
+    for t in range(6):
+        state, _ = traced_step(state, seq.points[t], seq.mask[t], seq.sensor_poses[t], seq.dts[t], small_params, jax.random.key(t))
+    # Changing a float parameter does not retrace either: it is a traced leaf.
+    traced_step(state, seq.points[0], seq.mask[0], seq.sensor_poses[0], seq.dts[1], small_params.replace(occupied_mass=0.8), jax.random.key(9))
+    # The public jitted step compiles once for a sequence too.
+    before = step._cache_size()
+    for t in range(3):
+        step(state, seq.points[t], seq.mask[t], seq.sensor_poses[t], seq.dts[t], small_params, jax.random.key(t))
+    assert step._cache_size() - before <= 1
+
+
+@pytest.mark.parametrize(
+    "changes, name",
+    [
+        (dict(occupied_mass=1.5), "occupied_mass"),
+        (dict(free_mass_near=0.0), "free_mass_near"),
+        (dict(velocity_noise_mps_per_sqrt_s=-1.0), "velocity_noise_mps_per_sqrt_s"),
+        (dict(num_particles=0), "num_particles"),
+        (dict(num_birth_particles=2.5), "num_birth_particles"),
+        (dict(min_range_m=80.0), "min_range_m"),
+        (dict(ground_max_height_m=5.0), "ground_max_height_m"),
+        (dict(appearance_dynamic_fraction=1.2), "appearance_dynamic_fraction"),
+        (dict(ageing_time_constant_s=0.0), "ageing_time_constant_s"),
+        (dict(birth_probability=float("nan")), "birth_probability"),
+        (dict(grid=(600, 600)), "grid"),
+    ],
+)
+def test_invalid_parameters_fail_at_construction_naming_the_parameter(changes, name):
+    with pytest.raises(ValueError, match=name):
+        FilterParams(**{"grid": GridSpec(-5.0, 5.0, -5.0, 5.0, 0.5), **changes})
