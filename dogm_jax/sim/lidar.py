@@ -42,7 +42,7 @@ class LidarSpec:
             raise ValueError("LidarSpec.num_rings and num_azimuth must be >= 1")
         if not self.elevation_min_deg <= self.elevation_max_deg:
             raise ValueError("LidarSpec.elevation_min_deg must not exceed elevation_max_deg")
-        if not -90.0 < self.elevation_min_deg and self.elevation_max_deg < 90.0:
+        if not (-90.0 < self.elevation_min_deg and self.elevation_max_deg < 90.0):
             raise ValueError("LidarSpec elevations must lie strictly between -90 and 90 degrees")
         if self.max_range_m <= 0 or self.range_noise_std_m < 0:
             raise ValueError("LidarSpec.max_range_m must be > 0 and range_noise_std_m >= 0")
@@ -129,6 +129,9 @@ def cast_scan(spec: LidarSpec, sensor_pose, polygons, heights, valid, key):
       return) and ``(num_beams,)`` bool.
     """
     elevation, azimuth = spec.beam_angles()
+    polygons, heights, valid = np.asarray(polygons), np.asarray(heights), np.asarray(valid)
+    if polygons.shape[0] == 0:  # no objects: one invalid placeholder keeps the shapes non-empty
+        polygons, heights, valid = np.zeros((1, 4, 2)), np.zeros((1,)), np.zeros((1,), bool)
     return _cast(
         jnp.asarray(elevation), jnp.asarray(azimuth), jnp.asarray(sensor_pose, jnp.float32),
         jnp.asarray(polygons, jnp.float32), jnp.asarray(heights, jnp.float32), jnp.asarray(valid, bool),

@@ -1,0 +1,95 @@
+"""Throughput of one DOGM grid update: jitted JAX vs the NumPy reference, in one run.
+
+The paper's grid (600 x 600 at 0.1 m), nuScenes-like scans (~34.7k beams) of the synthetic street
+scene, particle counts 2^16 .. 2^20 (newborn particles N/8), batch 1 and 8 (`vmap`). The filter
+is warmed up for 10 steps on the scene so that particles and masses are spread as in use; then
+one step on that state is timed. JAX timings include drawing the random numbers; the NumPy
+reference is handed pre-drawn ones. Medians of ``--repeats`` runs; compile time is reported
+separately. Milliseconds are per grid update (a batch of 8 counts 8 updates).
+
+    python -m benchmarks.filter_throughput            # full table (a few minutes on 2 cores)
+    python -m benchmarks.filter_throughput --quick    # 2^16 and 2^18, batch 1 only
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dogm_jax.filter import FilterParams, dogm, reference
+from dogm_jax.sim import synthetic
+
+
+def median_ms(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def warm_state(params, seq, key):
+    state, _ = dogm.run(dogm.init(params), seq.points[:10], seq.mask[:10], seq.sensor_poses[:10], seq.dts[:10], params, key)
+    return jax.block_until_ready(state)
+
+
+def bench_config(params, seq, batch, repeats, numpy_repeats):
+    t = 10  # the timed step uses scan 10 on the warmed state
+    state = warm_state(params, seq, jax.random.key(0))
+    points, mask, pose, dt = (jnp.asarray(a[t]) for a in (seq.points, seq.mask, seq.sensor_poses, seq.dts))
+    if batch == 1:
+        fn = dogm.step
+        args = (state, points, mask, pose, dt, params, jax.random.key(1))
+    else:
+        fn = jax.jit(jax.vmap(dogm.step, in_axes=(0, 0, 0, 0, 0, None, 0)))
+        rep = lambda a: jnp.broadcast_to(a, (batch,) + a.shape)
+        args = (jax.tree_util.tree_map(rep, state), rep(points), rep(mask), rep(pose), rep(dt), params,
+                jax.random.split(jax.random.key(1), batch))
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - start
+    jax_ms = median_ms(lambda: fn(*args), repeats)
+    compile_s = max(first - jax_ms / 1e3, 0.0)
+
+    noise = jax.block_until_ready(dogm.draw_step_noise(jax.random.key(2), params))
+    np_state = reference._np(state)
+    np_args = (np.asarray(points), np.asarray(mask), np.asarray(pose), float(dt), params, reference._np(noise))
+    numpy_ms = median_ms(lambda: [reference.step_with_noise(np_state, *np_args) for _ in range(batch)], numpy_repeats)
+    return jax_ms / batch, compile_s, numpy_ms / batch
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--log2-particles", type=int, nargs="+", default=[16, 18, 20])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--numpy-repeats", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="2^16 and 2^18 at batch 1, fewer repeats")
+    args = parser.parse_args()
+    if args.quick:
+        args.log2_particles, args.batches, args.repeats, args.numpy_repeats = [16, 18], [1], 5, 3
+
+    seq = synthetic.simulate(synthetic.street_world(0), 11, 0.1, jax.random.key(0), ego_velocity=(5.0, 0.0))
+    beams = seq.points.shape[1]
+    print(f"# DOGM filter throughput: 600x600 grid at 0.1 m, {beams} beams/scan "
+          f"(~{int(seq.mask.mean() * beams)} returns), jax {jax.__version__} on {jax.devices()[0].platform}, "
+          f"{platform.processor() or platform.machine()}, python {platform.python_version()}")
+    print("| particles | newborn | batch | JAX ms/update | compile s | NumPy ms/update | NumPy / JAX |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    for log2 in args.log2_particles:
+        n = 2**log2
+        params = FilterParams(num_particles=n, num_birth_particles=n // 8)
+        for batch in args.batches:
+            jax_ms, compile_s, numpy_ms = bench_config(params, seq, batch, args.repeats, args.numpy_repeats)
+            print(f"| 2^{log2} | 2^{log2 - 3} | {batch} | {jax_ms:.1f} | {compile_s:.1f} | {numpy_ms:.0f} | "
+                  f"{numpy_ms / jax_ms:.1f}x |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
