@@ -3,7 +3,7 @@
     python -m experiments.filter_demo [--out out/filter_demo] [--frames 40] [--seed 0]
 
 Writes ``dogm.png`` (the four states, the paper's RGB image and the velocity field at the last
-frame) and ``timing.txt`` into ``--out`` and prints their paths. The filter runs on the paper's
+frame) and ``report.txt`` (timing and how moving vs parked objects were classified) into ``--out`` and prints their paths. The filter runs on the paper's
 600 x 600 grid at 0.1 m with the default `FilterParams`.
 """
 
@@ -38,27 +38,27 @@ def main(argv=None):
     seq = synthetic.simulate(world, args.frames, 0.1, jax.random.key(args.seed), ego_velocity=(args.ego_speed, 0.0))
     params = FilterParams()
     start = time.perf_counter()
-    final, outputs = run(init(params), seq.points, seq.mask, seq.sensor_poses, seq.dts, params, jax.random.key(args.seed + 1))
+    final, _ = run(init(params), seq.points, seq.mask, seq.sensor_poses, seq.dts, params, jax.random.key(args.seed + 1))
     jax.block_until_ready(final)
     elapsed = time.perf_counter() - start
     print(f"filtered {args.frames} frames on a {params.grid.rows}x{params.grid.cols} grid with "
           f"{params.num_particles} particles in {elapsed:.1f} s (compile included)", flush=True)
 
     mean, _ = velocity_field(final, params)
-    masses = {k: np.asarray(getattr(final, k)) for k in ("free", "static", "dynamic", "unknown")}
     png = out / "dogm.png"
-    viz.save_dogm_figure(png, params.grid, masses, velocity=np.asarray(mean), boxes=seq.boxes[-1],
+    viz.save_dogm_figure(png, params.grid, final, velocity=np.asarray(mean), boxes=seq.boxes[-1],
                          title=f"synthetic street, frame {args.frames - 1} (t = {0.1 * (args.frames - 1):.1f} s)")
 
     # How well did the filter separate the moving cars from the parked ones?
     moving = np.hypot(*world.velocities.T) > 0.1
     report = [f"frames {args.frames}, grid {params.grid.shape}, particles {params.num_particles}, wall time {elapsed:.1f} s"]
     masks = np.asarray(geometry.box_masks(params.grid, seq.boxes[-1][:, :5]))
-    occupied = masses["static"] + masses["dynamic"] > 0.3
+    static, dynamic = np.asarray(final.static), np.asarray(final.dynamic)
+    occupied = static + dynamic > 0.3
     for label, select in (("moving objects", moving), ("static objects", ~moving)):
         cells = masks[select].any(0) & occupied
         if cells.any():
-            share = float(np.mean(masses["dynamic"][cells] > masses["static"][cells]))
+            share = float(np.mean(dynamic[cells] > static[cells]))
             report.append(f"{label}: {cells.sum()} observed cells, dynamic-dominant {share:.2f}")
     (out / "report.txt").write_text("\n".join(report) + "\n")
     print("\n".join(report))
