@@ -42,10 +42,10 @@ def test_static_wall_becomes_static_with_free_space_before_and_unknown_behind(sm
     assert behind_unknown > 0.95
 
 
-def observed_car_cells(params, seq, final):
-    """Cells inside the car's final box with occupied mass > 0.3: static, dynamic masses there."""
-    inside = np.asarray(geometry.box_masks(params.grid, jnp.asarray(seq.boxes[-1][:1, :5]))[0])
-    static, dynamic = np.asarray(final.static), np.asarray(final.dynamic)
+def observed_car_cells(params, box, static, dynamic):
+    """Cells inside ``box`` ``(6,)`` with occupied mass > 0.3, and the static, dynamic masses there."""
+    inside = np.asarray(geometry.box_masks(params.grid, jnp.asarray(box[None, :5]))[0])
+    static, dynamic = np.asarray(static), np.asarray(dynamic)
     cells = inside & (static + dynamic > 0.3)
     return cells, static[cells], dynamic[cells]
 
@@ -59,34 +59,41 @@ def velocity_error(params, final, cells, truth):
 
 # "Dynamic-dominant" here: of the occupied mass, the dynamic part is the larger (D > S). Unknown
 # and free compete with occupancy itself near a car's edges, which is not what is tested here.
+# Dynamic dominance is checked after 10 frames; the velocity after `velocity_frames`.
 @pytest.mark.parametrize(
-    "name, car, velocity, min_dynamic, max_error",
+    "name, car, velocity, min_dynamic, velocity_frames",
     [
         # Driving away along the road: rear face perpendicular to the motion.
-        ("away 5 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (5.0, 0.0), 0.6, 1.5),
-        ("away 8 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (8.0, 0.0), 0.6, 1.5),
-        # Crossing 12 m ahead, long side to the sensor: the visible face slides along itself, so
-        # its velocity is observable only at the ends; measured error ~2.1 m/s after 10 frames.
-        ("crossing 8 m/s", (12.0, 7.0, -np.pi / 2, 4.5, 1.9, 1.6), (0.0, -8.0), 0.8, 3.0),
+        ("away 5 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (5.0, 0.0), 0.6, 10),
+        ("away 8 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (8.0, 0.0), 0.6, 10),
+        # Crossing 12 m ahead, long side to the sensor: the visible face slides along itself (the
+        # aperture problem), so only its two ends tell the speed. After 1 s every speed that
+        # keeps a particle on the 4.5 m face (about 3.5-12.5 m/s) is still nearly as likely;
+        # measured error with seeds 1-5: 2.0-2.1 m/s after 10 frames, 1.3-1.4 after 15,
+        # 0.9-1.0 after 20 (the estimate is low: newborn mass at the leading end carries the
+        # zero-mean velocity prior until the particles that kept up replace it).
+        ("crossing 8 m/s", (12.0, 7.0, -np.pi / 2, 4.5, 1.9, 1.6), (0.0, -8.0), 0.8, 20),
     ],
 )
-def test_moving_car_becomes_dynamic_with_its_velocity(small_params, simulate_small, name, car, velocity, min_dynamic, max_error):
-    seq = simulate_small(box_world(car + velocity), 10)
-    final, _ = run_scene(small_params, seq)
-    cells, static, dynamic = observed_car_cells(small_params, seq, final)
-    dynamic_fraction = float(np.mean(dynamic > static))
+def test_moving_car_becomes_dynamic_with_its_velocity(small_params, simulate_small, name, car, velocity, min_dynamic, velocity_frames):
+    seq = simulate_small(box_world(car + velocity), velocity_frames)
+    final, out = run_scene(small_params, seq)
+    image_10 = np.asarray(out.image[9])  # channels [unknown, dynamic, static]
+    cells_10, static_10, dynamic_10 = observed_car_cells(small_params, seq.boxes[9][0], image_10[..., 2], image_10[..., 1])
+    dynamic_fraction = float(np.mean(dynamic_10 > static_10))
+    cells, _, _ = observed_car_cells(small_params, seq.boxes[-1][0], final.static, final.dynamic)
     estimate, error = velocity_error(small_params, final, cells, velocity)
-    print(f"{name}: {cells.sum()} observed cells, dynamic-dominant {dynamic_fraction:.2f}, "
-          f"velocity {estimate.round(2)} (error {error:.2f} m/s)")
-    assert cells.sum() >= 15
+    print(f"{name}: {cells_10.sum()} observed cells at frame 10, dynamic-dominant {dynamic_fraction:.2f}; "
+          f"velocity after {velocity_frames} frames {estimate.round(2)} (error {error:.2f} m/s)")
+    assert cells_10.sum() >= 15 and cells.sum() >= 15
     assert dynamic_fraction > min_dynamic
-    assert error < max_error
+    assert error < 1.5
 
 
 def test_parked_car_becomes_static(small_params, simulate_small):
     seq = simulate_small(box_world((12.0, 3.0, 0.0, 4.5, 1.9, 1.6, 0.0, 0.0)), 10)
     final, _ = run_scene(small_params, seq)
-    cells, static, dynamic = observed_car_cells(small_params, seq, final)
+    cells, static, dynamic = observed_car_cells(small_params, seq.boxes[-1][0], final.static, final.dynamic)
     static_fraction = float(np.mean(static > dynamic))
     print(f"parked car: {cells.sum()} observed cells, static-dominant {static_fraction:.2f}")
     assert cells.sum() >= 15
