@@ -3,7 +3,7 @@
 Objects are prisms: a convex footprint polygon (counter-clockwise or clockwise) extruded from the
 ground (z = 0) to a height. Every beam is intersected with the ground plane, every vertical face
 and every roof; the nearest hit wins, so occlusion is real. The computation is vectorised over
-beams x polygon edges.
+beams x polygon edges (factored: azimuths x edges, then rings x azimuths x objects).
 """
 
 from __future__ import annotations
@@ -54,64 +54,89 @@ class LidarSpec:
         return self.num_rings * self.num_azimuth
 
     def beam_angles(self):
-        """``(elevation, azimuth)`` of every beam, each ``(num_beams,)`` radians (sensor frame)."""
+        """``(elevation (R,), azimuth (A,))`` radians in the sensor frame.
+
+        Beam ``r * A + a`` of a scan is ring ``r`` (lowest first) at azimuth ``a``.
+        """
         elevation = np.deg2rad(np.linspace(self.elevation_min_deg, self.elevation_max_deg, self.num_rings))
         # Half-step offset: no beam lies exactly on the +-pi seam.
         azimuth = (np.arange(self.num_azimuth) + 0.5) * (2.0 * math.pi / self.num_azimuth) - math.pi
-        el, az = np.meshgrid(elevation, azimuth, indexing="ij")
-        return el.reshape(-1).astype(np.float32), az.reshape(-1).astype(np.float32)
+        return elevation.astype(np.float32), azimuth.astype(np.float32)
 
 
 def _cross(ax, ay, bx, by):
     return ax * by - ay * bx
 
 
+def _footprint_intervals(origin_xy, ux, uy, polygons, valid):
+    """Where each horizontal ray crosses each convex footprint.
+
+    Args:
+      origin_xy: ``(2,)`` sensor position; ux, uy: ``(A,)`` horizontal unit directions.
+      polygons: ``(K, V, 2)`` convex footprints (either orientation); valid: ``(K,)`` bool.
+    Returns:
+      ``(s_in, s_out)``, each ``(A, K)``: horizontal distances of entry and exit (``inf`` where
+      the ray misses, or where the sensor is inside the footprint: such objects are ignored).
+    """
+    a = polygons
+    e = jnp.roll(polygons, -1, axis=1) - a
+    rel_x, rel_y = a[..., 0] - origin_xy[0], a[..., 1] - origin_xy[1]  # (K, V)
+    # Ray (o + s u) against edge (a + lam e): s = cross(a - o, e) / cross(u, e).
+    denom = _cross(ux[:, None, None], uy[:, None, None], e[None, ..., 0], e[None, ..., 1])  # (A, K, V)
+    ok = jnp.abs(denom) > 1e-9
+    safe = jnp.where(ok, denom, 1.0)
+    s = _cross(rel_x, rel_y, e[..., 0], e[..., 1])[None] / safe
+    lam = _cross(rel_x[None], rel_y[None], ux[:, None, None], uy[:, None, None]) / safe
+    hit = ok & (lam >= -1e-6) & (lam <= 1.0 + 1e-6)
+    inf = jnp.float32(jnp.inf)
+    s_in = jnp.min(jnp.where(hit, s, inf), axis=-1)
+    s_out = jnp.max(jnp.where(hit, s, -inf), axis=-1)
+    usable = valid[None, :] & (s_in > 0) & (s_out >= s_in)
+    return jnp.where(usable, s_in, inf), jnp.where(usable, s_out, inf)
+
+
 @jax.jit
-def _nearest_hit(origin, direction, polygons, heights, valid):
-    """Nearest hit distance along each beam (inf where none).
+def _nearest_hit(origin, elevation, azimuth_world, polygons, heights, valid):
+    """Nearest hit distance of every beam (inf where none).
+
+    A spinning lidar's beams share their azimuth across rings, so each horizontal ray is
+    intersected with the footprints once (azimuths x objects x edges) and each ring only decides
+    at which height it meets the entry face, or whether it comes down on the roof (rings x
+    azimuths x objects): the same prism geometry as casting every beam against every edge, at a
+    fraction of the work.
 
     Args:
       origin: ``(3,)`` sensor position in the world.
-      direction: ``(B, 3)`` unit beam directions in the world.
-      polygons: ``(K, V, 2)`` footprints; heights ``(K,)``; valid ``(K,)`` bool.
+      elevation: ``(R,)`` ring elevations; azimuth_world: ``(A,)`` beam azimuths in the world.
+      polygons: ``(K, V, 2)`` convex footprints; heights ``(K,)``; valid ``(K,)`` bool.
     Returns:
-      ``(B,)`` float32 3D distance.
+      ``(R, A)`` float32 3D distances.
     """
-    ox, oy, oz = origin[0], origin[1], origin[2]
-    dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
-    horizontal = jnp.maximum(jnp.hypot(dx, dy), 1e-9)
-    ux, uy = dx / horizontal, dy / horizontal  # horizontal unit direction
-    slope = dz / horizontal  # dz per metre of horizontal travel
-    inf = jnp.float32(jnp.inf)
+    oz = origin[2]
+    ux, uy = jnp.cos(azimuth_world), jnp.sin(azimuth_world)
+    s_in, s_out = _footprint_intervals(origin[:2], ux, uy, polygons, valid)  # (A, K)
+    # Per (azimuth, object), the rings that hit it form an interval of slopes tan(elevation):
+    # the entry face spans [-oz, h - oz] / s_in; a descending beam above the face at entry still
+    # lands on the roof if it gets down to h before the exit, i.e. down to slope (h - oz) / s_out.
+    rise = (heights - oz)[None, :]  # (1, K)
+    hit_any = jnp.isfinite(s_in)
+    s_in_safe = jnp.where(hit_any, s_in, 1.0)
+    wall_low = jnp.where(hit_any, -oz / s_in_safe, jnp.inf)
+    wall_high = rise / s_in_safe
+    roof_low = jnp.minimum(rise / jnp.where(hit_any, s_out, 1.0), 0.0)
+    high = jnp.maximum(wall_high, roof_low)
+    slope = jnp.tan(elevation)  # (R,)
+    inv_slope = 1.0 / jnp.where(slope < 0, slope, -1.0)
 
-    t_ground = jnp.where(dz < 0, -oz / jnp.where(dz < 0, dz, -1.0), inf)
+    def nearest_for_ring(ring_slope, ring_inv_slope):  # -> (A,)
+        inside = (ring_slope >= wall_low) & (ring_slope <= high)
+        distance = jnp.where(ring_slope <= wall_high, s_in, rise * ring_inv_slope)
+        return jnp.min(jnp.where(inside, distance, jnp.inf), axis=-1)
 
-    a = polygons  # (K, V, 2)
-    e = jnp.roll(polygons, -1, axis=1) - a
-    # 2D ray (o + s u) against segment (a + lam e): s = cross(a - o, e) / cross(u, e).
-    rel_x, rel_y = a[..., 0] - ox, a[..., 1] - oy  # (K, V)
-    denom = _cross(ux[:, None, None], uy[:, None, None], e[None, ..., 0], e[None, ..., 1])  # (B, K, V)
-    safe = jnp.where(jnp.abs(denom) > 1e-9, denom, 1.0)
-    s = _cross(rel_x, rel_y, e[..., 0], e[..., 1])[None] / safe
-    lam = _cross(rel_x[None], rel_y[None], ux[:, None, None], uy[:, None, None]) / safe
-    z = oz + s * slope[:, None, None]
-    h = heights[None, :, None]
-    wall_ok = (jnp.abs(denom) > 1e-9) & (s > 0) & (lam >= 0) & (lam <= 1) & (z >= 0) & (z <= h) & valid[None, :, None]
-    s_wall = jnp.min(jnp.where(wall_ok, s, inf), axis=(1, 2))
-
-    # Roofs: the beam crosses z = height at horizontal distance s_roof; inside the footprint?
-    sloped = jnp.abs(slope[:, None]) > 1e-9
-    s_roof = jnp.where(sloped, (heights[None, :] - oz) / jnp.where(sloped, slope[:, None], 1.0), -1.0)  # (B, K)
-    px = ox + s_roof * ux[:, None]
-    py = oy + s_roof * uy[:, None]
-    area2 = jnp.sum(_cross(a[..., 0], a[..., 1], jnp.roll(a, -1, 1)[..., 0], jnp.roll(a, -1, 1)[..., 1]), axis=1)
-    orient = jnp.where(area2 >= 0, 1.0, -1.0)  # (K,)
-    side = _cross(e[None, ..., 0], e[None, ..., 1], px[..., None] - a[None, ..., 0], py[..., None] - a[None, ..., 1])
-    inside = jnp.all(side * orient[None, :, None] >= 0, axis=-1) & (jnp.abs(area2) > 0)[None]
-    roof_ok = inside & (s_roof > 0) & valid[None, :]
-    s_roof = jnp.min(jnp.where(roof_ok, s_roof, inf), axis=1)
-    # Horizontal distance -> distance along the (unit) beam.
-    return jnp.minimum(t_ground, jnp.minimum(s_wall, s_roof) / horizontal)
+    # One ring at a time keeps the working set at (A, K) (in cache) instead of (R, A, K).
+    s_object = jax.lax.map(lambda args: nearest_for_ring(*args), (slope, inv_slope))  # (R, A)
+    s_ground = jnp.where(slope < 0, -oz * inv_slope, jnp.inf)[:, None]
+    return jnp.minimum(s_object, s_ground) / jnp.cos(elevation)[:, None]
 
 
 def cast_scan(spec: LidarSpec, sensor_pose, polygons, heights, valid, key):
@@ -121,33 +146,56 @@ def cast_scan(spec: LidarSpec, sensor_pose, polygons, heights, valid, key):
       spec: the lidar.
       sensor_pose: ``(4,)`` ``(x, y, z, yaw)`` of the sensor in the world (z = mount height above
         the ground plane); the sensor frame is level (no roll / pitch).
-      polygons: ``(K, V, 2)`` object footprints in the world; heights: ``(K,)`` metres;
-      valid: ``(K,)`` bool (padding objects are invalid).
+      polygons: ``(K, V, 2)`` convex object footprints in the world (a footprint that contains
+        the sensor is ignored); heights: ``(K,)`` metres; valid: ``(K,)`` bool (padding objects
+        are invalid).
       key: PRNG key for range noise and dropout.
     Returns:
       ``(points, mask)``: ``(num_beams, 3)`` float32 points in the sensor frame (zeros where no
-      return) and ``(num_beams,)`` bool.
+      return) and ``(num_beams,)`` bool; beams ordered as in `LidarSpec.beam_angles`.
     """
     elevation, azimuth = spec.beam_angles()
-    polygons, heights, valid = np.asarray(polygons), np.asarray(heights), np.asarray(valid)
-    if polygons.shape[0] == 0:  # no objects: one invalid placeholder keeps the shapes non-empty
-        polygons, heights, valid = np.zeros((1, 4, 2)), np.zeros((1,)), np.zeros((1,), bool)
+    sensor_pose = np.asarray(sensor_pose, np.float64)
+    polygons = np.asarray(polygons, np.float64)
+    if polygons.size == 0:
+        polygons = np.zeros((0, 4, 2))
+    if polygons.ndim != 3 or polygons.shape[-1] != 2:
+        raise ValueError(f"cast_scan: polygons must be (K, V, 2) footprints, got shape {polygons.shape}")
+    heights, valid = np.asarray(heights, np.float32).reshape(-1), np.asarray(valid, bool).reshape(-1)
+    if not (polygons.shape[0] == heights.shape[0] == valid.shape[0]):
+        raise ValueError(f"cast_scan: polygons {polygons.shape}, heights {heights.shape} and valid {valid.shape} "
+                         "must describe the same number of objects")
+    # Objects wholly beyond the lidar's range cannot be hit: drop them before casting.
+    centred64 = polygons - sensor_pose[None, None, :2]
+    centre = centred64.mean(axis=1)
+    radius = np.linalg.norm(centred64 - centre[:, None], axis=-1).max(axis=1, initial=0.0)
+    reachable = valid & (np.linalg.norm(centre, axis=-1) - radius <= spec.max_range_m)
+    centred64, heights = centred64[reachable], heights[reachable]
+    # Pad the object count to a power of two (>= 16) so that scenes of similar size share one
+    # compiled program; compute in sensor-centred coordinates so float32 keeps millimetres far
+    # from the world origin.
+    k = centred64.shape[0]
+    padded = max(16, 1 << max(k - 1, 0).bit_length())
+    centred = np.zeros((padded,) + polygons.shape[1:], np.float32)
+    centred[:k] = centred64
+    pad_heights = np.zeros((padded,), np.float32)
+    pad_heights[:k] = heights
+    pad_valid = np.zeros((padded,), bool)
+    pad_valid[:k] = True
+    local_pose = np.array([0.0, 0.0, sensor_pose[2], sensor_pose[3]], np.float32)
     return _cast(
-        jnp.asarray(elevation), jnp.asarray(azimuth), jnp.asarray(sensor_pose, jnp.float32),
-        jnp.asarray(polygons, jnp.float32), jnp.asarray(heights, jnp.float32), jnp.asarray(valid, bool),
-        key, spec.max_range_m, spec.range_noise_std_m, spec.dropout,
+        jnp.asarray(elevation), jnp.asarray(azimuth), jnp.asarray(local_pose), jnp.asarray(centred),
+        jnp.asarray(pad_heights), jnp.asarray(pad_valid), key, spec.max_range_m, spec.range_noise_std_m, spec.dropout,
     )
 
 
 @jax.jit
 def _cast(elevation, azimuth, sensor_pose, polygons, heights, valid, key, max_range, noise_std, dropout):
     x, y, z, yaw = sensor_pose[0], sensor_pose[1], sensor_pose[2], sensor_pose[3]
-    local = jnp.stack(
-        [jnp.cos(elevation) * jnp.cos(azimuth), jnp.cos(elevation) * jnp.sin(azimuth), jnp.sin(elevation)], -1
-    )
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    world = jnp.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], -1)
-    t = _nearest_hit(jnp.stack([x, y, z]), world, polygons, heights, valid)
+    t = _nearest_hit(jnp.stack([x, y, z]), elevation, azimuth + yaw, polygons, heights, valid).reshape(-1)
+    el, az = jnp.meshgrid(elevation, azimuth, indexing="ij")
+    el, az = el.reshape(-1), az.reshape(-1)
+    local = jnp.stack([jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el)], -1)
     k_noise, k_drop = jax.random.split(key)
     t_meas = t + noise_std * jax.random.normal(k_noise, t.shape)
     mask = (t <= max_range) & (jax.random.uniform(k_drop, t.shape) >= dropout) & (t_meas > 0)
