@@ -58,3 +58,61 @@ def save_dogm_figure(path, grid: GridSpec, state, velocity=None, boxes=None, tit
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+_CLASS_COLORS = {
+    "car": "tab:blue", "truck": "navy", "pedestrian": "tab:red", "barrier": "tab:orange",
+    "pole": "black", "vegetation": "tab:green", "building": "tab:brown", "ego": "magenta",
+}
+
+
+def _to_ego_view(world_to_ego, xy):
+    """World ``(..., 2)`` -> plot coordinates ``(right, ahead)`` in the ego frame."""
+    xy = np.asarray(xy, np.float64)
+    local = xy @ world_to_ego[:2, :2].T + world_to_ego[:2, 3]
+    return np.stack([-local[..., 1], local[..., 0]], -1)
+
+
+def save_frame_figure(path, frame, vector_map, half_extent_m: float = 60.0, title: str = ""):
+    """Bird's-eye view of one `dogm_jax.data.source.Frame` in its ego frame (ego heading up).
+
+    Map layers (drivable area, lane centre lines, dividers, road edges), lidar points coloured by
+    height above the ground, vehicle boxes (moving ones solid, parked dashed) and other objects
+    coloured by class.
+    """
+    world_to_ego = np.linalg.inv(frame.ego_pose)
+    fig, ax = plt.subplots(figsize=(9, 9))
+    for polygon in vector_map.drivable_area:
+        ax.fill(*_to_ego_view(world_to_ego, polygon).T, color="0.88", linewidth=0)
+    for line in vector_map.lane_centerlines:
+        ax.plot(*_to_ego_view(world_to_ego, line).T, color="0.6", linewidth=0.6, linestyle=(0, (4, 4)))
+    for line in vector_map.lane_dividers:
+        ax.plot(*_to_ego_view(world_to_ego, line).T, color="goldenrod", linewidth=0.8)
+    for line in vector_map.road_edges:
+        ax.plot(*_to_ego_view(world_to_ego, line).T, color="0.2", linewidth=1.0)
+    points = np.asarray(frame.points)[np.asarray(frame.mask)]
+    world_points = points @ frame.sensor_pose[:3, :3].T + frame.sensor_pose[:3, 3]
+    view = _to_ego_view(world_to_ego, world_points[:, :2])
+    sc = ax.scatter(view[:, 0], view[:, 1], c=world_points[:, 2], s=0.8, cmap="turbo", vmin=0.0, vmax=4.0, linewidths=0)
+    fig.colorbar(sc, ax=ax, fraction=0.046, label="point height (m)")
+    for box, category, moving in zip(frame.vehicles.box, frame.vehicles.category, frame.vehicles.moving):
+        ring = _to_ego_view(world_to_ego, np.asarray(geometry.box_corners(box[None, :5]))[0])
+        ax.fill(*ring.T, fill=False, edgecolor=_CLASS_COLORS.get(str(category), "tab:blue"), linewidth=1.2,
+                linestyle="-" if moving else "--")
+    objects = frame.objects
+    for category, footprint, n in zip(objects.category, objects.footprint, objects.num_vertices):
+        ring = _to_ego_view(world_to_ego, footprint[:n])
+        ax.fill(*ring.T, color=_CLASS_COLORS.get(str(category), "0.4"), alpha=0.5, linewidth=0)
+    ego = _to_ego_view(world_to_ego, np.asarray(geometry.box_corners(frame.ego_box[None, :5]))[0])
+    ax.fill(*ego.T, color=_CLASS_COLORS["ego"], alpha=0.8)
+    handles = [plt.Line2D([], [], color=c, linewidth=3, label=k) for k, c in _CLASS_COLORS.items()]
+    ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8)
+    ax.set_xlim(-half_extent_m, half_extent_m)
+    ax.set_ylim(-half_extent_m, half_extent_m)
+    ax.set_aspect("equal")
+    ax.set_xlabel("right (m)")
+    ax.set_ylabel("ahead (m)")
+    ax.set_title(title or f"t = {frame.timestamp_s:.1f} s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

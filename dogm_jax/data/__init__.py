@@ -1,0 +1,1 @@
+"""Data: the scene-source contract and (later) the sequence dataset."""

@@ -1,0 +1,290 @@
+"""Traffic from highway-env: IDM + MOBIL vehicles on real lane geometry, recorded at 10 Hz.
+
+highway-env builds the road network and the traffic of a scene type; this module replaces its
+controlled vehicle with the same driver model as everyone else (an `IDMVehicle`: no learning
+agent), steps the road at ``substeps`` times the frame rate and records every vehicle's box and
+speed at each frame. It also samples the lane geometry around the ego's path, from which
+`dogm_jax.sim.world` builds the map and the static world.
+
+Frames: highway-env draws with y pointing down, so its (x, y) frame is left-handed as seen from
+above. Everything recorded here is mirrored into a right-handed world (x, -y, yaw -> -yaw), so
+traffic keeps to the right and roundabouts turn counter-clockwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+# Scene type -> (highway-env id, its configuration). Speeds are the env's own lane limits.
+SCENE_TYPES = {
+    "highway": ("highway-v0", {"lanes_count": 3, "vehicles_count": 30}),
+    "urban": ("two-way-v0", {}),
+    "intersection": ("intersection-v0", {"spawn_probability": 0.6}),
+    "roundabout": ("roundabout-v0", {}),
+    "merge": ("merge-v0", {}),
+    "exit": ("exit-v0", {"lanes_count": 3, "vehicles_count": 20}),
+}
+# Scene types whose roads are urban streets: parked cars, sidewalks, pedestrians, buildings.
+URBAN_SCENE_TYPES = ("urban", "intersection", "roundabout")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrafficConfig:
+    """How one traffic scene is simulated.
+
+    scene_type: a key of `SCENE_TYPES`.
+    duration_s: recorded length; num_frames = round(duration_s / frame_interval_s) + 1.
+    frame_interval_s: time between recorded frames (0.1 s = 10 Hz, as nuScenes sweeps are used).
+    substeps: simulation steps per frame (IDM at 20 Hz is smoother and crashes less than at 10).
+    speed_factor: multiplies every vehicle's initial and desired speed.
+    density: traffic density multiplier (highway / exit: vehicles per lane length; intersection:
+      spawn rate; urban: inverse of the gaps between vehicles); 1 is highway-env's default.
+    truck_fraction: share of the other vehicles that are trucks (longer, wider, taller).
+    seed: seeds highway-env and the vehicle sizes.
+    """
+
+    scene_type: str = "highway"
+    duration_s: float = 20.0
+    frame_interval_s: float = 0.1
+    substeps: int = 2
+    speed_factor: float = 1.0
+    density: float = 1.0
+    truck_fraction: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.scene_type not in SCENE_TYPES:
+            raise ValueError(f"TrafficConfig.scene_type {self.scene_type!r} is unknown; use one of {sorted(SCENE_TYPES)}")
+        if not self.duration_s > 0 or not self.frame_interval_s > 0:
+            raise ValueError("TrafficConfig.duration_s and frame_interval_s must be > 0")
+        if self.substeps < 1:
+            raise ValueError(f"TrafficConfig.substeps must be >= 1, got {self.substeps}")
+        if not 0.2 <= self.speed_factor <= 2.0:
+            raise ValueError(f"TrafficConfig.speed_factor must be in [0.2, 2], got {self.speed_factor}")
+        if not 0.25 <= self.density <= 4.0:
+            raise ValueError(f"TrafficConfig.density must be in [0.25, 4], got {self.density}")
+        if not 0.0 <= self.truck_fraction <= 1.0:
+            raise ValueError(f"TrafficConfig.truck_fraction must be in [0, 1], got {self.truck_fraction}")
+
+    @property
+    def num_frames(self) -> int:
+        return int(round(self.duration_s / self.frame_interval_s)) + 1
+
+
+@dataclasses.dataclass(frozen=True)
+class LaneGeometry:
+    """One lane sampled about every metre (world frame).
+
+    center: ``(L, 2)``; heading: ``(L,)`` direction of travel; width: ``(L,)``;
+    borders: ``(2, L, 2)`` the two border lines (index 0 and 1 as highway-env's line types);
+    border_types: highway-env `LineType` of each border (0 none, 1 striped, 2 continuous,
+    3 continuous line).
+    """
+
+    center: np.ndarray
+    heading: np.ndarray
+    width: np.ndarray
+    borders: np.ndarray
+    border_types: tuple[int, int]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrafficRecord:
+    """Vehicles over T frames (world frame). Track n is one vehicle; the ego is separate.
+
+    times: ``(T,)`` seconds from the first frame.
+    ego_box: ``(T, 6)`` ``(cx, cy, yaw, length, width, height)``; ego_speed: ``(T,)``.
+    track_ids: ``(N,)`` int64 instance ids (1, 2, ...; the ego is 0).
+    category: ``(N,)`` str ("car" / "truck").
+    present: ``(T, N)`` bool; box: ``(T, N, 6)`` (zeros where absent); speed: ``(T, N)``.
+    lanes: the lane geometry within ``region_margin_m`` of the ego's path.
+    ego_crashed: whether the ego collided (such scenes are resimulated by the world builder).
+    """
+
+    times: np.ndarray
+    ego_box: np.ndarray
+    ego_speed: np.ndarray
+    track_ids: np.ndarray
+    category: np.ndarray
+    present: np.ndarray
+    box: np.ndarray
+    speed: np.ndarray
+    lanes: tuple[LaneGeometry, ...]
+    ego_crashed: bool
+
+
+def _make_env(config: TrafficConfig):
+    import gymnasium as gym
+
+    import highway_env  # noqa: F401  (registers the environments)
+
+    env_id, env_config = SCENE_TYPES[config.scene_type]
+    env_config = dict(env_config)
+    if config.scene_type in ("highway", "exit"):
+        env_config["vehicles_density"] = config.density
+    if config.scene_type == "intersection":
+        env_config["spawn_probability"] = min(1.0, env_config["spawn_probability"] * config.density)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gymnasium's deprecation chatter about env attributes
+        env = gym.make(env_id, render_mode=None)
+        env.unwrapped.configure(
+            {"simulation_frequency": int(round(config.substeps / config.frame_interval_s)),
+             "policy_frequency": int(round(1.0 / config.frame_interval_s)),
+             "duration": config.duration_s + 10.0, **env_config}
+        )
+        env.reset(seed=config.seed)
+    return env.unwrapped
+
+
+def _populate_two_way(env, rng, density: float):
+    """Urban two-way street: replace highway-env's five fast cars by a seeded stream each way.
+
+    Nobody changes lanes (highway-env's MOBIL would overtake into the oncoming lane).
+    """
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    road = env.road
+    road.vehicles = [env.vehicle]
+    env.vehicle.enable_lane_change = False
+    # Only the stretch the ego can meet within ~25 s: ahead of it in its own lane, and oncoming
+    # traffic up to ~550 m down the road (highway-env's neighbour search is quadratic in the
+    # number of vehicles, so vehicles it never meets would only cost time).
+    for lane_index, start, stop in ((("a", "b", 1), 45.0, 360.0), (("b", "a", 0), 250.0, 760.0)):
+        lane = road.network.get_lane(lane_index)
+        s = start + rng.uniform(0.0, 20.0)
+        while s < stop:
+            vehicle = IDMVehicle(road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=rng.uniform(8.0, 13.0),
+                                 enable_lane_change=False)
+            vehicle.target_lane_index = lane_index
+            vehicle.target_speed = rng.uniform(9.0, 14.0)
+            road.vehicles.append(vehicle)
+            s += rng.uniform(14.0, 45.0) / density
+
+
+def _mirror_xy(xy):
+    xy = np.asarray(xy, np.float64)
+    return np.stack([xy[..., 0], -xy[..., 1]], -1)
+
+
+def _sample_lane(lane, step_m: float = 1.0) -> LaneGeometry:
+    length = float(min(lane.length, 20000.0))
+    s = np.linspace(0.0, length, max(2, int(np.ceil(length / step_m)) + 1))
+    width = np.array([lane.width_at(v) for v in s])
+    center = np.array([lane.position(v, 0.0) for v in s])
+    borders = np.stack([np.array([lane.position(v, side * w / 2) for v, w in zip(s, width)]) for side in (-1.0, 1.0)])
+    heading = np.array([lane.heading_at(v) for v in s])
+    return LaneGeometry(_mirror_xy(center), -heading, width, _mirror_xy(borders), tuple(int(t) for t in lane.line_types))
+
+
+def _clip_lane(lane: LaneGeometry, lo, hi) -> list[LaneGeometry]:
+    """The runs of a lane's samples inside the box [lo, hi] (each with >= 2 samples)."""
+    inside = np.all((lane.center >= lo) & (lane.center <= hi), axis=-1)
+    runs, start = [], None
+    for i, flag in enumerate(np.append(inside, False)):
+        if flag and start is None:
+            start = i
+        elif not flag and start is not None:
+            if i - start >= 2:
+                sl = slice(start, i)
+                runs.append(LaneGeometry(lane.center[sl], lane.heading[sl], lane.width[sl], lane.borders[:, sl], lane.border_types))
+            start = None
+    return runs
+
+
+def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0) -> TrafficRecord:
+    """Simulate one traffic scene and record it (deterministic given the config)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = _make_env(config)
+    road = env.road
+    rng = np.random.default_rng([config.seed, 7])
+    if config.scene_type == "urban":
+        env.vehicle.speed, env.vehicle.target_speed = 11.0, 12.0
+        _populate_two_way(env, rng, config.density)
+    ego = IDMVehicle.create_from(env.vehicle)
+    ego.enable_lane_change = config.scene_type != "urban"
+    road.vehicles[road.vehicles.index(env.vehicle)] = ego
+    ego.speed *= config.speed_factor
+    ego.target_speed *= config.speed_factor
+
+    ids: dict[int, int] = {}  # id(vehicle) -> track index
+    sizes: list[tuple[str, float, float, float]] = []  # category, length, width, height
+
+    def register(vehicle):
+        if id(vehicle) in ids:
+            return
+        if rng.uniform() < config.truck_fraction:
+            size = ("truck", rng.uniform(7.0, 11.0), rng.uniform(2.4, 2.6), rng.uniform(3.0, 4.0))
+        else:
+            size = ("car", rng.uniform(4.0, 5.2), rng.uniform(1.75, 2.0), rng.uniform(1.4, 1.9))
+        # Per-instance sizes: highway-env's collision checks and IDM gaps then use them too.
+        vehicle.LENGTH, vehicle.WIDTH = size[1], size[2]
+        vehicle.diagonal = float(np.hypot(size[1], size[2]))
+        vehicle.speed *= config.speed_factor
+        if hasattr(vehicle, "target_speed"):
+            vehicle.target_speed *= config.speed_factor * rng.uniform(0.85, 1.1)
+        ids[id(vehicle)] = len(sizes)
+        sizes.append(size)
+
+    ego_dims = (4.6, 1.9, 1.7)
+    ego.LENGTH, ego.WIDTH = ego_dims[0], ego_dims[1]
+    steps: list[list[tuple[int, np.ndarray, float]]] = []
+    ego_boxes, ego_speeds = [], []
+    dt = config.frame_interval_s / config.substeps
+    ego_crashed = False
+    for frame in range(config.num_frames):
+        if frame > 0:
+            for _ in range(config.substeps):
+                road.act()
+                road.step(dt)
+            # The intersection keeps its traffic flowing with spawns and removals at the exits.
+            if hasattr(env, "_spawn_vehicle") and config.scene_type == "intersection":
+                env._clear_vehicles()
+                # Its spawn probability is per second; spawns are tried once per frame here.
+                env._spawn_vehicle(spawn_probability=SCENE_TYPES["intersection"][1]["spawn_probability"] * config.frame_interval_s)
+        ego_crashed |= bool(ego.crashed)
+        rows = []
+        for vehicle in road.vehicles:
+            if vehicle is ego:
+                continue
+            register(vehicle)
+            rows.append((ids[id(vehicle)], np.array(vehicle.position, np.float64), float(vehicle.heading), float(vehicle.speed)))
+        steps.append(rows)
+        ego_boxes.append([ego.position[0], -ego.position[1], -ego.heading, *ego_dims])
+        ego_speeds.append(float(ego.speed))
+
+    num_frames, num_tracks = config.num_frames, len(sizes)
+    present = np.zeros((num_frames, num_tracks), bool)
+    box = np.zeros((num_frames, num_tracks, 6))
+    speed = np.zeros((num_frames, num_tracks))
+    for t, rows in enumerate(steps):
+        for n, position, heading, v in rows:
+            present[t, n] = True
+            box[t, n] = [position[0], -position[1], -heading, sizes[n][1], sizes[n][2], sizes[n][3]]
+            speed[t, n] = abs(v)
+    ego_box = np.asarray(ego_boxes, np.float64)
+    ego_box[:, 2] = np.angle(np.exp(1j * ego_box[:, 2]))
+    box[..., 2] = np.where(present, np.angle(np.exp(1j * box[..., 2])), 0.0)
+
+    lo = ego_box[:, :2].min(0) - region_margin_m
+    hi = ego_box[:, :2].max(0) + region_margin_m
+    lanes = []
+    for start in road.network.graph:
+        for end in road.network.graph[start]:
+            for lane in road.network.graph[start][end]:
+                lanes.extend(_clip_lane(_sample_lane(lane), lo, hi))
+    return TrafficRecord(
+        times=np.arange(num_frames) * config.frame_interval_s,
+        ego_box=ego_box,
+        ego_speed=np.asarray(ego_speeds),
+        track_ids=np.arange(1, num_tracks + 1, dtype=np.int64),
+        category=np.array([s[0] for s in sizes], dtype="<U16"),
+        present=present,
+        box=box,
+        speed=speed,
+        lanes=tuple(lanes),
+        ego_crashed=ego_crashed,
+    )
