@@ -59,26 +59,28 @@ def relative_pose2(frame_pose2, pose2):
     return jnp.stack([c * dx + s * dy, -s * dx + c * dy, yaw], axis=-1)
 
 
-def box_corners(boxes):
-    """Corners of boxes ``(..., 5)`` ``(cx, cy, yaw, length, width)`` -> ``(..., 4, 2)``.
+def box_corners(boxes, xp=jnp):
+    """Corners of boxes ``(..., >=5)`` ``(cx, cy, yaw, length, width, ...)`` -> ``(..., 4, 2)``.
 
     Corners are counter-clockwise: front-left, rear-left, rear-right, front-right, i.e.
     ``(+l/2, +w/2), (-l/2, +w/2), (-l/2, -w/2), (+l/2, -w/2)`` in the box frame.
+    ``xp=numpy`` computes in NumPy (float64, no dispatch: for host-side loops).
     """
+    boxes = xp.asarray(boxes)
     cx, cy, yaw, length, width = (boxes[..., i] for i in range(5))
-    half = jnp.stack(
+    half = xp.stack(
         [
-            jnp.stack([length, width], -1),
-            jnp.stack([-length, width], -1),
-            jnp.stack([-length, -width], -1),
-            jnp.stack([length, -width], -1),
+            xp.stack([length, width], -1),
+            xp.stack([-length, width], -1),
+            xp.stack([-length, -width], -1),
+            xp.stack([length, -width], -1),
         ],
         axis=-2,
     ) * 0.5
-    c, s = jnp.cos(yaw)[..., None], jnp.sin(yaw)[..., None]
+    c, s = xp.cos(yaw)[..., None], xp.sin(yaw)[..., None]
     x = cx[..., None] + c * half[..., 0] - s * half[..., 1]
     y = cy[..., None] + s * half[..., 0] + c * half[..., 1]
-    return jnp.stack([x, y], axis=-1)
+    return xp.stack([x, y], axis=-1)
 
 
 def convex_polygon_masks(grid: GridSpec, polygons, valid=None):
@@ -93,6 +95,7 @@ def convex_polygon_masks(grid: GridSpec, polygons, valid=None):
       ``(K, H, W)`` bool.
     """
     x, y = grid.cell_centers()
+    polygons = jnp.asarray(polygons, jnp.float32)
     start = polygons
     end = jnp.roll(polygons, -1, axis=1)
     edge = end - start  # (K, V, 2)
@@ -106,7 +109,7 @@ def convex_polygon_masks(grid: GridSpec, polygons, valid=None):
     )  # (K, V, H, W)
     inside = jnp.all(cross * orient >= 0.0, axis=1) & (jnp.abs(area2) > 0)[:, None, None]
     if valid is not None:
-        inside = inside & valid[:, None, None]
+        inside = inside & jnp.asarray(valid, bool)[:, None, None]
     return inside
 
 
@@ -128,9 +131,9 @@ def polygon_mask(grid: GridSpec, vertices, valid=None):
     Memory is ``O(H * W)``: the edges are scanned one at a time.
     """
     x, y = grid.cell_centers()
+    vertices = jnp.asarray(vertices, jnp.float32)
     num = vertices.shape[0]
-    if valid is None:
-        valid = jnp.ones((num,), dtype=bool)
+    valid = jnp.ones((num,), dtype=bool) if valid is None else jnp.asarray(valid, bool)
     # Closing vertex for each vertex: the next valid one, wrapping to the first valid one.
     idx = jnp.arange(num)
     first_valid = jnp.argmax(valid)

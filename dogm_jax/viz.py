@@ -1,6 +1,8 @@
-"""Figures: DOGM images and velocity fields as PNGs (matplotlib, headless)."""
+"""Figures: DOGM images, velocity fields and bird's-eye views of frames as PNGs (matplotlib, headless)."""
 
 from __future__ import annotations
+
+import functools
 
 import matplotlib
 
@@ -73,46 +75,81 @@ def _to_ego_view(world_to_ego, xy):
     return np.stack([-local[..., 1], local[..., 0]], -1)
 
 
-def save_frame_figure(path, frame, vector_map, half_extent_m: float = 60.0, title: str = ""):
-    """Bird's-eye view of one `dogm_jax.data.source.Frame` in its ego frame (ego heading up).
+def draw_frame(ax, frame, vector_map, view_pose=None):
+    """Draw one `dogm_jax.data.source.Frame` on ``ax`` in the frame of ``view_pose``.
 
     Map layers (drivable area, lane centre lines, dividers, road edges), lidar points coloured by
-    height above the ground, vehicle boxes (moving ones solid, parked dashed) and other objects
-    coloured by class.
+    height above the ground, vehicle boxes (moving solid, stopped dashed), other objects by class
+    and the ego. Axes: right (m) and ahead (m) of ``view_pose`` (4 x 4 view -> world; default the
+    frame's ego pose), i.e. the layout of `GridSpec.extent_imshow`. Returns the points' scatter.
     """
-    world_to_ego = np.linalg.inv(frame.ego_pose)
-    fig, ax = plt.subplots(figsize=(9, 9))
+    world_to_view = np.linalg.inv(frame.ego_pose if view_pose is None else view_pose)
+    view = functools.partial(_to_ego_view, world_to_view)
     for polygon in vector_map.drivable_area:
-        ax.fill(*_to_ego_view(world_to_ego, polygon).T, color="0.88", linewidth=0)
+        ax.fill(*view(polygon).T, color="0.88", linewidth=0)
     for line in vector_map.lane_centerlines:
-        ax.plot(*_to_ego_view(world_to_ego, line).T, color="0.6", linewidth=0.6, linestyle=(0, (4, 4)))
+        ax.plot(*view(line).T, color="0.6", linewidth=0.6, linestyle=(0, (4, 4)))
     for line in vector_map.lane_dividers:
-        ax.plot(*_to_ego_view(world_to_ego, line).T, color="goldenrod", linewidth=0.8)
+        ax.plot(*view(line).T, color="goldenrod", linewidth=0.8)
     for line in vector_map.road_edges:
-        ax.plot(*_to_ego_view(world_to_ego, line).T, color="0.2", linewidth=1.0)
+        ax.plot(*view(line).T, color="0.2", linewidth=1.0)
     points = np.asarray(frame.points)[np.asarray(frame.mask)]
     world_points = points @ frame.sensor_pose[:3, :3].T + frame.sensor_pose[:3, 3]
-    view = _to_ego_view(world_to_ego, world_points[:, :2])
-    sc = ax.scatter(view[:, 0], view[:, 1], c=world_points[:, 2], s=0.8, cmap="turbo", vmin=0.0, vmax=4.0, linewidths=0)
-    fig.colorbar(sc, ax=ax, fraction=0.046, label="point height (m)")
+    xy = view(world_points[:, :2])
+    scatter = ax.scatter(xy[:, 0], xy[:, 1], c=world_points[:, 2], s=0.8, cmap="turbo", vmin=0.0, vmax=4.0, linewidths=0)
     for box, category, moving in zip(frame.vehicles.box, frame.vehicles.category, frame.vehicles.moving):
-        ring = _to_ego_view(world_to_ego, np.asarray(geometry.box_corners(box[None, :5]))[0])
+        ring = view(geometry.box_corners(box, xp=np))
         ax.fill(*ring.T, fill=False, edgecolor=_CLASS_COLORS.get(str(category), "tab:blue"), linewidth=1.2,
                 linestyle="-" if moving else "--")
     objects = frame.objects
     for category, footprint, n in zip(objects.category, objects.footprint, objects.num_vertices):
-        ring = _to_ego_view(world_to_ego, footprint[:n])
-        ax.fill(*ring.T, color=_CLASS_COLORS.get(str(category), "0.4"), alpha=0.5, linewidth=0)
-    ego = _to_ego_view(world_to_ego, np.asarray(geometry.box_corners(frame.ego_box[None, :5]))[0])
-    ax.fill(*ego.T, color=_CLASS_COLORS["ego"], alpha=0.8)
+        ax.fill(*view(footprint[:n]).T, color=_CLASS_COLORS.get(str(category), "0.4"), alpha=0.5, linewidth=0)
+    ax.fill(*view(geometry.box_corners(frame.ego_box, xp=np)).T, color=_CLASS_COLORS["ego"], alpha=0.8)
     handles = [plt.Line2D([], [], color=c, linewidth=3, label=k) for k, c in _CLASS_COLORS.items()]
     ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8)
-    ax.set_xlim(-half_extent_m, half_extent_m)
-    ax.set_ylim(-half_extent_m, half_extent_m)
     ax.set_aspect("equal")
     ax.set_xlabel("right (m)")
     ax.set_ylabel("ahead (m)")
+    return scatter
+
+
+def save_frame_figure(path, frame, vector_map, half_extent_m: float = 60.0, title: str = ""):
+    """Bird's-eye view of one frame around its ego (ego heading up), to a PNG (see `draw_frame`)."""
+    fig, ax = plt.subplots(figsize=(9, 9))
+    scatter = draw_frame(ax, frame, vector_map)
+    fig.colorbar(scatter, ax=ax, fraction=0.046, label="point height (m)")
+    ax.set_xlim(-half_extent_m, half_extent_m)
+    ax.set_ylim(-half_extent_m, half_extent_m)
     ax.set_title(title or f"t = {frame.timestamp_s:.1f} s")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def save_frame_and_dogm(path, frame, vector_map, grid_pose, grid: GridSpec, state, title: str = ""):
+    """Side by side, on the same grid: the frame (points, boxes, map) and the DOGM RGB image.
+
+    Args:
+      grid_pose: ``(4, 4)`` grid frame -> world (the sequence's origin pose); grid: its `GridSpec`.
+      state: the `FilterState` after ``frame``.
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.4))
+    scatter = draw_frame(axes[0], frame, vector_map, grid_pose)
+    fig.colorbar(scatter, ax=axes[0], fraction=0.046, label="point height (m)")
+    axes[0].set_title(f"simulated sweep, t = {frame.timestamp_s:.1f} s")
+    extent = grid.extent_imshow()
+    axes[1].imshow(np.clip(np.asarray(dogm_image(state)), 0, 1), extent=extent)
+    to_grid = np.linalg.inv(grid_pose)
+    for box in frame.vehicles.box:
+        ring = _to_ego_view(to_grid, geometry.box_corners(box, xp=np))
+        axes[1].plot(*np.vstack([ring, ring[:1]]).T, color="white", linewidth=0.6)
+    axes[1].set_title("DOGM [R unknown, G dynamic, B static], boxes white")
+    axes[1].set_xlabel("right (m)")
+    axes[1].set_ylabel("ahead (m)")
+    for ax in axes:
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
     plt.close(fig)

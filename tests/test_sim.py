@@ -9,12 +9,16 @@ from matplotlib.path import Path
 
 from dogm_jax import geometry
 from dogm_jax.data.source import validate_scene
-from dogm_jax.filter import FilterParams, init, run
+from dogm_jax.data.frames import boxes_to_frame, filter_input, points_to_frame, world_to_frame
+from dogm_jax.filter import FilterParams, dominance_counts, init, run
 from dogm_jax.grid import GridSpec
 from dogm_jax.sim.lidar import LidarSpec
 from dogm_jax.sim.scene import SimConfig, SimSource
 from dogm_jax.sim.traffic import SCENE_TYPES
-from dogm_jax.sim.world import box_polygon
+
+def box_corners(box):
+    return geometry.box_corners(box, xp=np)
+
 
 FAST_LIDAR = LidarSpec(num_rings=16, num_azimuth=500, range_noise_std_m=0.02, dropout=0.0)
 
@@ -67,7 +71,7 @@ def test_scene_is_valid_and_nothing_overlaps_at_spawn(scenes, scene_type):
     # Moving vehicles drive on lanes; parked cars stand off every lane.
     assert inside_any(lanes, moving[:, :2]).all()
     for box in parked:
-        corners = box_polygon(box)
+        corners = box_corners(box)
         assert not inside_any(lanes, np.vstack([corners * 0.98 + 0.02 * box[:2], box[None, :2]])).any()
     # Static clutter stands off the drivable area (which includes the parking strips).
     objects = frame.objects
@@ -75,7 +79,7 @@ def test_scene_is_valid_and_nothing_overlaps_at_spawn(scenes, scene_type):
     centroids = objects.footprint[static].mean(axis=1)
     assert not inside_any(scene.map.drivable_area, centroids).any()
     # Nothing overlaps at spawn: vehicles, the ego, parked cars, clutter, pedestrians.
-    polygons = [box_polygon(frame.ego_box)] + [box_polygon(b) for b in frame.vehicles.box]
+    polygons = [box_corners(frame.ego_box)] + [box_corners(b) for b in frame.vehicles.box]
     polygons += [fp[:n] for fp, n in zip(objects.footprint, objects.num_vertices)]
     centres = np.array([p.mean(0) for p in polygons])
     radii = np.array([np.linalg.norm(p - p.mean(0), axis=1).max() for p in polygons])
@@ -104,7 +108,7 @@ def test_lidar_returns_match_the_annotations(scenes, scene_type):
     pts = world_points(frame)
     above_ground = pts[pts[:, 2] > 0.1]
     # Every return above the ground lies on an annotated vehicle or object (no phantom points).
-    polygons = [box_polygon(b) for b in frame.vehicles.box] + [fp[:n] for fp, n in zip(frame.objects.footprint, frame.objects.num_vertices)]
+    polygons = [box_corners(b) for b in frame.vehicles.box] + [fp[:n] for fp, n in zip(frame.objects.footprint, frame.objects.num_vertices)]
     grown = [p.mean(0) + 1.05 * (p - p.mean(0)) + 0.05 * np.sign(p - p.mean(0)) for p in polygons]
     assert inside_any(grown, above_ground[:, :2]).all()
     # Each vehicle with a clear line of sight within 30 m has returns on it.
@@ -143,54 +147,31 @@ def test_bad_configs_and_names_fail_clearly():
         SimSource(1).load_scene("sim-0042")
 
 
-def to_grid_frame(origin_pose, boxes):
-    """World boxes -> the grid frame of ``origin_pose`` (4x4 ego pose)."""
-    inv = np.linalg.inv(origin_pose)
-    xy = boxes[:, :2] @ inv[:2, :2].T + inv[:2, 3]
-    yaw = boxes[:, 2] - np.arctan2(origin_pose[1, 0], origin_pose[0, 0])
-    return np.concatenate([xy, yaw[:, None], boxes[:, 3:]], 1)
-
-
-def test_filter_on_a_simulated_street(scenes):
+def test_filter_on_a_simulated_street():
     """Moving vehicles end dynamic-dominant; parked cars and buildings static-dominant."""
-    sim = SimSource(1, seed=2, config=short_config("urban", duration_s=2.5,
-                                                   lidar=LidarSpec(num_rings=32, num_azimuth=1084, dropout=0.02))).simulate("sim-0000")
+    config = short_config("urban", duration_s=2.5, lidar=LidarSpec(num_rings=32, num_azimuth=1084, dropout=0.02))
+    sim = SimSource(1, seed=2, config=config).simulate("sim-0000")
     frames = [sim.frame(i) for i in range(len(sim.traffic.times))]
     origin = frames[0].ego_pose
-    to_grid = np.linalg.inv(origin)
+    to_grid = world_to_frame(origin)
     grid = GridSpec(-10.0, 30.0, -20.0, 20.0, 0.2)
     params = FilterParams(grid=grid, num_particles=2**16, num_birth_particles=2**13, num_azimuth_bins=720)
-    points = np.stack([f.points for f in frames])
-    mask = np.stack([f.mask for f in frames])
-    poses = np.stack([to_grid @ f.sensor_pose for f in frames]).astype(np.float32)
-    dts = np.array([0.0] + [0.1] * (len(frames) - 1), np.float32)
-    final, _ = run(init(params), points, mask, poses, dts, params, jax.random.key(0))
-    static, dynamic = np.asarray(final.static), np.asarray(final.dynamic)
+    seq = filter_input(frames, origin)
+    final, _ = run(init(params), seq.points, seq.mask, seq.sensor_poses, seq.dts, params, jax.random.key(0))
     last = frames[-1]
-
-    def observed(boxes):
-        masks = np.asarray(geometry.box_masks(grid, jnp.asarray(to_grid_frame(origin, boxes)[:, :5], jnp.float32)))
-        return masks & ((static + dynamic) > 0.3)[None]
-
-    movers = last.vehicles.box[last.vehicles.speed > 3.0]
-    parked = last.vehicles.box[~last.vehicles.moving]
-    buildings = np.array([[*fp[:n].mean(0), 0.0, 1.0, 1.0, h] for fp, n, h, c in zip(
-        last.objects.footprint, last.objects.num_vertices, last.objects.height, last.objects.category) if c == "building"])
-    moving_cells = observed(movers).any(0)
-    parked_cells = observed(parked).any(0)
-    building_mask = np.zeros(grid.shape, bool)
-    for fp, n, c in zip(last.objects.footprint, last.objects.num_vertices, last.objects.category):
-        if c == "building":
-            rel = fp[:n] @ to_grid[:2, :2].T + to_grid[:2, 3]
-            building_mask |= np.asarray(geometry.polygon_mask(grid, jnp.asarray(rel, jnp.float32)))
-    building_cells = building_mask & ((static + dynamic) > 0.3)
-    moving_dyn = float(np.mean(dynamic[moving_cells] > static[moving_cells]))
-    parked_static = float(np.mean(static[parked_cells] > dynamic[parked_cells]))
-    building_static = float(np.mean(static[building_cells] > dynamic[building_cells]))
-    print(f"moving vehicles: {moving_cells.sum()} cells, dynamic-dominant {moving_dyn:.2f}; parked cars: "
-          f"{parked_cells.sum()} cells, static-dominant {parked_static:.2f}; buildings: {building_cells.sum()} cells, "
-          f"static-dominant {building_static:.2f}")
-    assert len(buildings) > 0 and moving_cells.sum() >= 20 and parked_cells.sum() >= 50 and building_cells.sum() >= 50
-    assert moving_dyn > 0.6
-    assert parked_static > 0.8
-    assert building_static > 0.9
+    boxes = boxes_to_frame(to_grid, last.vehicles.box)
+    movers = np.asarray(geometry.box_masks(grid, boxes[last.vehicles.speed > 3.0, :5])).any(0)
+    parked = np.asarray(geometry.box_masks(grid, boxes[~last.vehicles.moving, :5])).any(0)
+    buildings = np.zeros(grid.shape, bool)
+    for fp, n, category in zip(last.objects.footprint, last.objects.num_vertices, last.objects.category):
+        if category == "building":
+            buildings |= np.asarray(geometry.polygon_mask(grid, points_to_frame(to_grid, fp[:n])))
+    (n_moving, moving_dynamic, _), (n_parked, _, parked_static), (n_building, _, building_static) = (
+        dominance_counts(final, region) for region in (movers, parked, buildings))
+    print(f"moving vehicles: {n_moving} cells, dynamic-dominant {moving_dynamic / n_moving:.2f}; parked cars: "
+          f"{n_parked} cells, static-dominant {parked_static / n_parked:.2f}; buildings: {n_building} cells, "
+          f"static-dominant {building_static / n_building:.2f}")
+    assert n_moving >= 20 and n_parked >= 50 and n_building >= 50
+    assert moving_dynamic / n_moving > 0.6
+    assert parked_static / n_parked > 0.8
+    assert building_static / n_building > 0.9

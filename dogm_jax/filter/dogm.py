@@ -369,6 +369,20 @@ def occupancy(state: FilterState):
     return state.static + state.dynamic
 
 
+def dominance_counts(state: FilterState, region, min_occupied: float = 0.3) -> tuple[int, int, int]:
+    """How the filter classified a region's occupied cells.
+
+    Args:
+      state: a `FilterState`; region: ``(H, W)`` bool cells of interest (e.g. a box mask).
+      min_occupied: cells count as observed where static + dynamic exceeds this.
+    Returns:
+      ``(observed, dynamic_dominant, static_dominant)`` cell counts (D > S and S >= D).
+    """
+    observed = jnp.asarray(region, bool) & (occupancy(state) > min_occupied)
+    dynamic_wins = state.dynamic > state.static
+    return (int(jnp.sum(observed)), int(jnp.sum(observed & dynamic_wins)), int(jnp.sum(observed & ~dynamic_wins)))
+
+
 def velocity_field(state: FilterState, params: FilterParams):
     """Per-cell mean and covariance of the velocity of the dynamic mass.
 

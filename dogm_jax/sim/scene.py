@@ -21,7 +21,8 @@ import numpy as np
 from dogm_jax.data.source import Annotations, Frame, Objects, Scene
 from dogm_jax.sim.lidar import LidarSpec, cast_scan
 from dogm_jax.sim.traffic import SCENE_TYPES, URBAN_SCENE_TYPES, TrafficConfig, TrafficRecord, simulate_traffic
-from dogm_jax.sim.world import World, WorldConfig, box_polygon, build_world
+from dogm_jax import geometry
+from dogm_jax.sim.world import World, WorldConfig, build_world
 
 SENSOR_HEIGHT_M = 1.8  # LIDAR_TOP above the ground, at the ego's centre
 MOVING_SPEED_MPS = 0.5  # annotated "moving" above this speed
@@ -104,7 +105,7 @@ def _se2(x, y, yaw, z) -> np.ndarray:
 
 def _box_footprints(boxes, num_vertices: int) -> np.ndarray:
     """``(K, num_vertices, 2)`` box corners, padded by repeating the last corner."""
-    corners = np.stack([box_polygon(b) for b in boxes]) if len(boxes) else np.zeros((0, 4, 2))
+    corners = geometry.box_corners(np.asarray(boxes, np.float64).reshape(-1, 6), xp=np)
     return np.concatenate([corners, np.repeat(corners[:, -1:], num_vertices - 4, axis=1)], axis=1)
 
 

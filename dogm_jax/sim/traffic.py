@@ -142,20 +142,26 @@ def _make_env(config: TrafficConfig):
 def _populate_two_way(env, rng, density: float):
     """Urban two-way street: replace highway-env's five fast cars by a seeded stream each way.
 
+    The ego starts 100 m down the 800 m street, so there is street (and traffic) behind it too.
     Nobody changes lanes (highway-env's MOBIL would overtake into the oncoming lane).
     """
     from highway_env.vehicle.behavior import IDMVehicle
 
     road = env.road
+    own_lane = road.network.get_lane(("a", "b", 1))
+    env.vehicle.position = own_lane.position(100.0, 0.0)
     road.vehicles = [env.vehicle]
     env.vehicle.enable_lane_change = False
-    # Only the stretch the ego can meet within ~25 s: ahead of it in its own lane, and oncoming
-    # traffic up to ~550 m down the road (highway-env's neighbour search is quadratic in the
-    # number of vehicles, so vehicles it never meets would only cost time).
-    for lane_index, start, stop in ((("a", "b", 1), 45.0, 360.0), (("b", "a", 0), 250.0, 760.0)):
+    # Only the stretch the ego can meet within ~25 s (highway-env's neighbour search is
+    # quadratic in the number of vehicles): its own lane from 70 m behind to ~330 m ahead, and
+    # oncoming traffic up to ~600 m down the street (arc length along b -> a runs backwards).
+    for lane_index, start, stop in ((("a", "b", 1), 30.0, 430.0), (("b", "a", 0), 100.0, 700.0)):
         lane = road.network.get_lane(lane_index)
         s = start + rng.uniform(0.0, 20.0)
         while s < stop:
+            if lane_index[1] == "b" and abs(s - 100.0) < 12.0:  # leave room around the ego
+                s += 12.0
+                continue
             vehicle = IDMVehicle(road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=rng.uniform(8.0, 13.0),
                                  enable_lane_change=False)
             vehicle.target_lane_index = lane_index
@@ -194,8 +200,17 @@ def _clip_lane(lane: LaneGeometry, lo, hi) -> list[LaneGeometry]:
     return runs
 
 
-def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0) -> TrafficRecord:
-    """Simulate one traffic scene and record it (deterministic given the config)."""
+def _receding(vehicle, ego, radius_m: float) -> bool:
+    offset = vehicle.position - ego.position
+    return bool(np.linalg.norm(offset) > radius_m and np.dot(offset, vehicle.velocity - ego.velocity) > 0)
+
+
+def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0, cull_radius_m: float = 300.0) -> TrafficRecord:
+    """Simulate one traffic scene and record it (deterministic given the config).
+
+    Vehicles farther than ``cull_radius_m`` from the ego and moving away from it are removed
+    from the road (their tracks end); ``region_margin_m`` bounds the lane geometry kept around the ego's path.
+    """
     from highway_env.vehicle.behavior import IDMVehicle
 
     env = _make_env(config)
@@ -245,6 +260,9 @@ def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0) -> Tr
                 env._clear_vehicles()
                 # Its spawn probability is per second; spawns are tried once per frame here.
                 env._spawn_vehicle(spawn_probability=SCENE_TYPES["intersection"][1]["spawn_probability"] * config.frame_interval_s)
+        # Vehicles far from the ego and getting farther will not come back into the lidar's
+        # range; dropping them keeps highway-env's quadratic neighbour search small.
+        road.vehicles = [v for v in road.vehicles if v is ego or not _receding(v, ego, cull_radius_m)]
         ego_crashed |= bool(ego.crashed)
         rows = []
         for vehicle in road.vehicles:

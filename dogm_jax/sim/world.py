@@ -29,6 +29,7 @@ import dataclasses
 import numpy as np
 from matplotlib.path import Path
 
+from dogm_jax import geometry
 from dogm_jax.data.source import VectorMap
 from dogm_jax.sim.traffic import LaneGeometry
 
@@ -147,14 +148,6 @@ class _Raster:
         return self.cells[ij[..., 0], ij[..., 1]] & inside
 
 
-def box_polygon(box) -> np.ndarray:
-    """Corners ``(4, 2)`` of one box ``(cx, cy, yaw, length, width, ...)``, counter-clockwise."""
-    cx, cy, yaw, length, width = box[:5]
-    c, s = np.cos(yaw), np.sin(yaw)
-    local = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]]) * [length, width]
-    return np.stack([cx + c * local[:, 0] - s * local[:, 1], cy + s * local[:, 0] + c * local[:, 1]], -1)
-
-
 def _box_samples(box, margin=0.1, step=0.25) -> np.ndarray:
     """Points covering a box grown by ``margin`` (placement checks)."""
     cx, cy, yaw, length, width = box[:5]
@@ -253,7 +246,7 @@ class _Placer:
         return True
 
     def add_box(self, category, box, height, on_drivable_ok=False, margin=0.1) -> bool:
-        return self.add(category, box_polygon(box), height, _box_samples(box, margin), on_drivable_ok)
+        return self.add(category, geometry.box_corners(box, xp=np), height, _box_samples(box, margin), on_drivable_ok)
 
     def static_objects(self) -> StaticObjects:
         m = len(self.category)
