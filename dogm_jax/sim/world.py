@@ -385,10 +385,16 @@ def _place_pedestrians(paths, per_100m, placer: _Placer, rng) -> Pedestrians:
         for s in np.sort(rng.uniform(0.0, arc[-1], count)):
             if taken and s - taken[-1] < 1.0:  # at least 1 m apart at spawn
                 continue
+            walker = Pedestrians((line,), np.zeros(1, np.int64), np.array([s]), np.ones(1),
+                                 np.array([[rng.uniform(0.4, 0.6), rng.uniform(0.5, 0.7), rng.uniform(1.5, 1.9)]]))
+            # The walking line avoids what was placed from its own kerb; this also catches what
+            # other kerbs (facing streets, corners) put on it.
+            if not placer.free(_box_samples(walker.boxes_at(0.0)[0], margin=0.05)):
+                continue
             taken.append(s)
             chosen_path.append(p)
             start.append(s)
             speed.append(rng.choice([-1.0, 1.0]) * rng.uniform(0.8, 1.6))
-            size.append([rng.uniform(0.4, 0.6), rng.uniform(0.5, 0.7), rng.uniform(1.5, 1.9)])
+            size.append(walker.size[0])
     return Pedestrians(tuple(paths), np.asarray(chosen_path, np.int64), np.asarray(start), np.asarray(speed),
                        np.asarray(size).reshape(-1, 3))
