@@ -27,10 +27,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from matplotlib.path import Path
 
 from dogm_jax import geometry
+from dogm_jax.data.raster import polygon_cells
 from dogm_jax.data.source import VectorMap
+from dogm_jax.grid import GridSpec
 from dogm_jax.sim.traffic import LaneGeometry
 
 _MAX_VERTICES = 8
@@ -123,29 +124,19 @@ class _Raster:
     """A boolean raster over a box of the world, for placement checks (0.25 m cells)."""
 
     def __init__(self, lo, hi, resolution=0.25):
-        self.lo = np.asarray(lo, np.float64) - 5.0
-        self.resolution = resolution
-        self.shape = tuple(int(np.ceil((np.asarray(hi) + 5.0 - self.lo)[i] / resolution)) for i in (0, 1))
-        self.cells = np.zeros(self.shape, bool)
-
-    def _index(self, xy):
-        ij = np.floor((np.asarray(xy) - self.lo) / self.resolution).astype(np.int64)
-        inside = np.all((ij >= 0) & (ij < np.asarray(self.shape)), axis=-1)
-        return np.clip(ij, 0, np.asarray(self.shape) - 1), inside
+        lo = np.floor((np.asarray(lo, np.float64) - 5.0) / resolution) * resolution
+        hi = np.ceil((np.asarray(hi, np.float64) + 5.0) / resolution) * resolution
+        # The world box as a grid frame at the world origin (identity pose).
+        self.grid = GridSpec(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), resolution)
+        self.cells = np.zeros(self.grid.shape, bool)
 
     def fill(self, polygon):
-        polygon = np.asarray(polygon)
-        (i0, j0), _ = self._index(polygon.min(0))
-        (i1, j1), _ = self._index(polygon.max(0))
-        ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
-        centers = self.lo + (np.stack([ii, jj], -1).reshape(-1, 2) + 0.5) * self.resolution
-        inside = Path(polygon).contains_points(centers, radius=1e-9).reshape(ii.shape)
-        self.cells[ii[inside], jj[inside]] = True
+        self.cells[polygon_cells(self.grid, polygon)] = True
 
     def hits(self, xy) -> np.ndarray:
         """``(...)`` bool: the raster is set at these points (points outside it count as free)."""
-        ij, inside = self._index(xy)
-        return self.cells[ij[..., 0], ij[..., 1]] & inside
+        index, inside = self.grid.flat_index(np.asarray(xy, np.float64))
+        return self.cells.reshape(-1)[index] & inside
 
 
 def _box_samples(box, margin=0.1, step=0.25) -> np.ndarray:

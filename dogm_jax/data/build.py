@@ -1,0 +1,437 @@
+"""From scenes to the paper's training sequences, written as shards (resumable, atomic).
+
+A *window* (one sequence) of a scene has 10 input frames at 0.1 s (t-0.9 ... t) and 6 targets at
+t+0.0, 0.5, ... 2.5 s; windows do not overlap (a new one every 3.5 s), and the filter runs over
+``warmup_frames`` before the first input frame and on through the future frames. Each window has
+its own grid frame: the ego pose at its first input frame (heading up; the filter's `GridSpec`,
+10 m behind / 50 m ahead / +-30 m by default).
+
+Stored per sequence (``h x w`` = the network grid; see `FIELDS` for dtypes and encodings):
+
+- ``dogm`` (10, h, w, 3): input DOGM images [unknown, dynamic, static], area-resized;
+- ``semantics`` (2, 10, h, w): vehicle labels on occupied cells, source 0 = annotations,
+  1 = simulated detector (area-resized: the fraction of each cell that is labelled);
+- ``map`` (h, w, 3): `dogm_jax.data.raster.map_raster` at the network grid;
+- ``target_perceived`` / ``target_all`` (6, h, w): vehicles perceived in the input plus the ego
+  box / every annotated vehicle plus the ego box, at the 6 target times;
+- ``future_dogm`` (5, h, w, 3): the filter's DOGM at t+0.5 ... t+2.5 (OGM baselines' targets);
+- ``drivable`` (h, w) and ``other`` (6, h, w): drivable area; non-vehicle categories at the targets;
+- ``vehicle_*``: per vehicle seen in the input (padded to ``max_vehicles``): instance id, box at
+  each target time (grid frame), present at that time, perceived, dynamic (moving at t).
+
+Binary rasters are drawn directly at the network grid (cell centres inside the shape); DOGM and
+semantic images are computed on the filter grid and area-resized (`raster.area_resize`).
+
+"Perceived": some cell of the vehicle's box (at that frame) has static + dynamic > 0.3 in some
+input frame. Semantic label: `semantics.semantic_channel` with ``semantic_rule`` (default the
+paper's: static or dynamic > 0.3) where the source's vehicle boxes cover the cell.
+
+Shards: the windows of ``scenes_per_shard`` consecutive scenes of a split, one folder of ``.npy``
+files (memory-mappable for random access) and a ``meta.json`` with counts, per-file SHA-256 and
+the shard's statistics. A shard is written to a temporary folder and renamed into place, so a
+half-written shard is never visible; a rerun skips complete shards and so resumes a killed
+build, with the same bytes as an uninterrupted one. ``manifest.json`` is written last.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+from typing import Callable
+
+import jax
+import numpy as np
+
+from dogm_jax import geometry
+from dogm_jax.data import raster, semantics
+from dogm_jax.data.frames import boxes_to_frame, filter_input, points_to_frame, world_to_frame
+from dogm_jax.data.semantics import DetectorConfig
+from dogm_jax.data.source import OBJECT_CLASSES, Scene, SceneSource
+from dogm_jax.filter import FilterParams, init, run
+from dogm_jax.grid import GridSpec
+from dogm_jax.sim.scene import SimConfig
+
+SCHEMA_VERSION = 1
+
+# name -> (dtype, encoding). Shapes are in the module docstring; probabilities are stored as
+# uint8 round(p * 255); binary masks as uint8 0/1.
+FIELDS = {
+    "dogm": ("uint8", "p*255"),
+    "semantics": ("uint8", "p*255"),
+    "map": ("uint8", "p*255"),
+    "target_perceived": ("uint8", "0/1"),
+    "target_all": ("uint8", "0/1"),
+    "future_dogm": ("uint8", "p*255"),
+    "drivable": ("uint8", "0/1"),
+    "other": ("uint8", "0/1"),
+    "vehicle_id": ("int64", "instance id, -1 = padding"),
+    "vehicle_box": ("float32", "(cx, cy, yaw, length, width, height) grid frame per target time"),
+    "vehicle_present": ("uint8", "0/1 per target time"),
+    "vehicle_perceived": ("uint8", "0/1"),
+    "vehicle_dynamic": ("uint8", "0/1 moving at the present frame"),
+}
+SEMANTIC_SOURCES = ("annotations", "detector")
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildConfig:
+    """Everything that determines a dataset (stored in its manifest).
+
+    source: "sim" (the built-in simulator; the nuScenes reader comes with its own issue).
+    sim / num_train_scenes / num_val_scenes / seed: the simulated source; the first
+      ``num_train_scenes`` scenes are the train split, the next ``num_val_scenes`` val.
+    filter: the DOGM filter (its grid is every sequence's grid frame layout).
+    warmup_frames, input_frames, target_step_frames, num_targets, window_stride_frames: the
+      window shape in frames of 0.1 s (paper: 10 input frames, targets every 5 frames, 6 targets,
+      non-overlapping 3.5 s windows).
+    network_size: rows of the network grid (the paper: 256); columns follow the grid's aspect.
+    semantic_rule / occupied_threshold: see `semantics.semantic_channel`.
+    detector: the simulated detector (semantic source 1).
+    other_categories: object classes of the ``other`` mask.
+    max_vehicles: per-sequence vehicle slots of the evaluation fields (error if exceeded).
+    scenes_per_shard: scenes per shard (the unit of resumption).
+    """
+
+    name: str = "quick"
+    source: str = "sim"
+    sim: SimConfig = SimConfig()
+    num_train_scenes: int = 8
+    num_val_scenes: int = 2
+    seed: int = 0
+    filter: FilterParams = FilterParams()
+    warmup_frames: int = 10
+    input_frames: int = 10
+    target_step_frames: int = 5
+    num_targets: int = 6
+    window_stride_frames: int = 35
+    network_size: int = 256
+    semantic_rule: str = "static_or_dynamic"
+    occupied_threshold: float = 0.3
+    detector: DetectorConfig = DetectorConfig()
+    other_categories: tuple[str, ...] = tuple(c for c in OBJECT_CLASSES)
+    max_vehicles: int = 128
+    scenes_per_shard: int = 4
+
+    def __post_init__(self):
+        if self.source != "sim":
+            raise ValueError(f"BuildConfig.source must be 'sim' (the only source in this version), got {self.source!r}")
+        for name in ("num_train_scenes", "num_val_scenes", "warmup_frames"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"BuildConfig.{name} must be >= 0")
+        for name in ("input_frames", "target_step_frames", "num_targets", "window_stride_frames",
+                     "network_size", "max_vehicles", "scenes_per_shard"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"BuildConfig.{name} must be >= 1")
+        if self.semantic_rule not in semantics.SEMANTIC_RULES:
+            raise ValueError(f"BuildConfig.semantic_rule must be one of {semantics.SEMANTIC_RULES}")
+        if not 0.0 < self.occupied_threshold < 1.0:
+            raise ValueError("BuildConfig.occupied_threshold must be in (0, 1)")
+        unknown = set(self.other_categories) - set(OBJECT_CLASSES)
+        if unknown:
+            raise ValueError(f"BuildConfig.other_categories has unknown classes {sorted(unknown)}; use {OBJECT_CLASSES}")
+        self.network_grid  # validates the network size against the grid
+        if self.window_frames > round(self.sim.duration_s / self.sim.frame_interval_s) + 1:
+            raise ValueError(f"BuildConfig: a window needs {self.window_frames} frames but sim scenes have "
+                             f"{round(self.sim.duration_s / self.sim.frame_interval_s) + 1}; lengthen sim.duration_s")
+
+    @property
+    def window_frames(self) -> int:
+        """Frames the filter runs over per window: warm-up, input, and on to the last target."""
+        return self.warmup_frames + self.input_frames + (self.num_targets - 1) * self.target_step_frames
+
+    @property
+    def network_grid(self) -> GridSpec:
+        """The filter grid's extent at the network resolution."""
+        g = self.filter.grid
+        resolution = (g.x_max_m - g.x_min_m) / self.network_size
+        try:
+            return GridSpec(g.x_min_m, g.x_max_m, g.y_min_m, g.y_max_m, resolution)
+        except ValueError as error:
+            raise ValueError(f"BuildConfig.network_size {self.network_size} does not divide the grid's "
+                             f"lateral extent into whole cells ({error}); pick another size") from None
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
+
+
+def window_starts(num_frames: int, config: BuildConfig) -> list[int]:
+    """First input frame index of every window of a scene of ``num_frames`` frames."""
+    starts, first = [], config.warmup_frames
+    while first - config.warmup_frames + config.window_frames <= num_frames:
+        starts.append(first)
+        first += config.window_stride_frames
+    return starts
+
+
+def _u8(probability) -> np.ndarray:
+    return np.round(np.clip(probability, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+@dataclasses.dataclass
+class WindowStats:
+    """Counts over windows (summed over a shard / a split)."""
+
+    sequences: int = 0
+    vehicles_seen: int = 0
+    vehicles_perceived: int = 0
+    perceived_dynamic: int = 0
+    detector_intersection: int = 0
+    detector_union: int = 0
+    detector_positive: int = 0
+
+    def add(self, other: "WindowStats"):
+        for field in dataclasses.fields(self):
+            setattr(self, field.name, getattr(self, field.name) + getattr(other, field.name))
+
+    def summary(self) -> dict:
+        return {
+            "sequences": self.sequences,
+            "vehicles_perceived": self.vehicles_perceived,
+            "dynamic_share_of_perceived": self.perceived_dynamic / max(self.vehicles_perceived, 1),
+            "detector_iou": self.detector_intersection / max(self.detector_union, 1),
+            "detector_precision": self.detector_intersection / max(self.detector_positive, 1),
+        }
+
+
+def box_perceived(grid: GridSpec, occupied, box) -> bool:
+    """Whether any cell of ``box`` (grid frame, centre rule) is occupied in ``occupied`` ``(H, W)``."""
+    return bool(np.asarray(occupied)[raster.polygon_cells(grid, geometry.box_corners(box, xp=np))].any())
+
+
+def filter_window(scene: Scene, first: int, config: BuildConfig, key):
+    """Run the filter over one window in its grid frame.
+
+    Returns:
+      ``(to_grid, inputs, future)``: world -> grid transform, the DOGM images ``(10, H, W, 3)``
+      of the input frames and ``(num_targets - 1, H, W, 3)`` at the future target times.
+    """
+    start = first - config.warmup_frames
+    frames = scene.frames[start : start + config.window_frames]
+    origin = scene.frames[first].ego_pose
+    seq = filter_input(frames, origin)
+    params = config.filter
+    n_in = config.warmup_frames + config.input_frames
+    k_in, k_future = jax.random.split(key)
+    state, out_in = run(init(params), seq.points[:n_in], seq.mask[:n_in], seq.sensor_poses[:n_in], seq.dts[:n_in], params, k_in)
+    _, out_future = run(state, seq.points[n_in:], seq.mask[n_in:], seq.sensor_poses[n_in:], seq.dts[n_in:], params, k_future)
+    future_index = np.arange(1, config.num_targets) * config.target_step_frames - 1
+    inputs = np.asarray(out_in.image[config.warmup_frames:])
+    return world_to_frame(origin), inputs, np.asarray(out_future.image)[future_index]
+
+
+def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.random.Generator, filtered=None):
+    """One sequence (a dict of `FIELDS` arrays) and its `WindowStats`.
+
+    ``filtered``: the window's `filter_window` output, if already computed (else it is run here).
+    """
+    grid, net = config.filter.grid, config.network_grid
+    size = net.shape
+    to_grid, inputs, future = filter_window(scene, first, config, key) if filtered is None else filtered
+    static, dynamic = inputs[..., 2], inputs[..., 1]
+    occupied = static + dynamic > config.occupied_threshold
+    stats = WindowStats(sequences=1)
+
+    labels = np.zeros((2, config.input_frames) + grid.shape, bool)
+    seen: dict[int, dict] = {}
+    for k in range(config.input_frames):
+        frame = scene.frames[first + k]
+        boxes = boxes_to_frame(to_grid, frame.vehicles.box)
+        truth = raster.boxes_mask(grid, boxes)
+        detected = raster.boxes_mask(grid, boxes_to_frame(to_grid, semantics.detect_vehicles(frame, config.detector, rng)))
+        stats.detector_intersection += int(np.count_nonzero(truth & detected))
+        stats.detector_union += int(np.count_nonzero(truth | detected))
+        stats.detector_positive += int(np.count_nonzero(detected))
+        for source, mask in enumerate((truth, detected)):
+            labels[source, k] = semantics.semantic_channel(static[k], dynamic[k], mask, config.semantic_rule, config.occupied_threshold)
+        for vid, box, moving in zip(frame.vehicles.instance_id, boxes, frame.vehicles.moving):
+            entry = seen.setdefault(int(vid), {"perceived": False, "moving": bool(moving)})
+            entry["moving"] = bool(moving)  # the latest input frame's flag: at t where present
+            entry["perceived"] |= box_perceived(grid, occupied[k], box)
+
+    ids = sorted(seen)
+    if len(ids) > config.max_vehicles:
+        raise ValueError(f"scene {scene.name!r} window at frame {first}: {len(ids)} vehicles in the input but "
+                         f"max_vehicles={config.max_vehicles}; raise BuildConfig.max_vehicles")
+    perceived_ids = {i for i in ids if seen[i]["perceived"]}
+    stats.vehicles_seen = len(ids)
+    stats.vehicles_perceived = len(perceived_ids)
+    stats.perceived_dynamic = sum(seen[i]["moving"] for i in perceived_ids)
+
+    present_index = first + config.input_frames - 1
+    target_frames = [scene.frames[present_index + j * config.target_step_frames] for j in range(config.num_targets)]
+    slot = {vid: n for n, vid in enumerate(ids)}
+    vehicle_box = np.zeros((config.max_vehicles, config.num_targets, 6), np.float32)
+    vehicle_present = np.zeros((config.max_vehicles, config.num_targets), np.uint8)
+    target_perceived = np.zeros((config.num_targets,) + size, np.uint8)
+    target_all = np.zeros((config.num_targets,) + size, np.uint8)
+    other = np.zeros((config.num_targets,) + size, np.uint8)
+    for j, frame in enumerate(target_frames):
+        boxes = boxes_to_frame(to_grid, frame.vehicles.box)
+        ego = boxes_to_frame(to_grid, frame.ego_box)
+        keep = np.array([int(v) in perceived_ids for v in frame.vehicles.instance_id], bool)
+        target_perceived[j] = raster.boxes_mask(net, np.concatenate([boxes[keep], ego]))
+        target_all[j] = raster.boxes_mask(net, np.concatenate([boxes, ego]))
+        for vid, box in zip(frame.vehicles.instance_id, boxes):
+            if int(vid) in slot:
+                vehicle_box[slot[int(vid)], j] = box
+                vehicle_present[slot[int(vid)], j] = 1
+        objects = frame.objects
+        chosen = [points_to_frame(to_grid, fp[:n]) for fp, n, c in zip(objects.footprint, objects.num_vertices, objects.category)
+                  if c in config.other_categories]
+        other[j] = raster.polygons_mask(net, chosen)
+
+    vehicle_id = np.full((config.max_vehicles,), -1, np.int64)
+    vehicle_id[: len(ids)] = ids
+    flags = lambda key: np.array([seen[i][key] for i in ids] + [False] * (config.max_vehicles - len(ids)), np.uint8)
+    map_image = raster.map_raster(net, scene.map, to_grid)
+    sample = {
+        "dogm": _u8(raster.area_resize(inputs, size)),
+        "semantics": _u8(raster.area_resize(labels[..., None].astype(np.float32), size)[..., 0]),
+        "map": _u8(map_image),
+        "target_perceived": target_perceived,
+        "target_all": target_all,
+        "future_dogm": _u8(raster.area_resize(future, size)),
+        "drivable": (map_image[..., 0] > 0.5).astype(np.uint8),
+        "other": other,
+        "vehicle_id": vehicle_id,
+        "vehicle_box": vehicle_box,
+        "vehicle_present": vehicle_present,
+        "vehicle_perceived": flags("perceived"),
+        "vehicle_dynamic": flags("moving"),
+    }
+    return sample, stats
+
+
+def materialize(scene: Scene) -> Scene:
+    """The scene with its frames read once into a list (windows read each frame several times)."""
+    return dataclasses.replace(scene, frames=list(scene.frames))
+
+
+def window_key_and_rng(config: BuildConfig, scene_index: int, window_index: int):
+    """The filter's PRNG key and the detector's generator of one window (fixed by the seed)."""
+    seed = np.random.SeedSequence([config.seed, scene_index, window_index])
+    return jax.random.key(int(seed.generate_state(1)[0] % (2**31))), np.random.default_rng(seed.spawn(1)[0])
+
+
+def make_source(config: BuildConfig) -> SceneSource:
+    """The scene source the config names, with its scenes in split order (train, then val)."""
+    from dogm_jax.sim.scene import SimSource
+
+    return SimSource(config.num_train_scenes + config.num_val_scenes, config.seed, config.sim)
+
+
+def split_scenes(config: BuildConfig, source: SceneSource) -> dict[str, list[str]]:
+    """Train / val scene names (splits are by scene, never by window)."""
+    names = list(source.scene_names())
+    return {"train": names[: config.num_train_scenes],
+            "val": names[config.num_train_scenes : config.num_train_scenes + config.num_val_scenes]}
+
+
+def _sha256(path: pathlib.Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _shard_complete(path: pathlib.Path) -> dict | None:
+    """The shard's meta if it is complete (meta present, every file there with its size), else None."""
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+    for name, info in meta["files"].items():
+        file = path / name
+        if not file.is_file() or file.stat().st_size != info["bytes"]:
+            return None
+    return meta
+
+
+def write_shard(directory: pathlib.Path, samples: list[dict], meta: dict) -> dict:
+    """Write a shard atomically (temporary folder, then rename). Returns its meta with checksums."""
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = directory.parent / f".tmp-{directory.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    files = {}
+    for field, (dtype, _) in FIELDS.items():
+        array = np.stack([s[field] for s in samples]).astype(dtype)
+        np.save(tmp / f"{field}.npy", array)
+        files[f"{field}.npy"] = {"sha256": _sha256(tmp / f"{field}.npy"), "bytes": (tmp / f"{field}.npy").stat().st_size,
+                                 "shape": list(array.shape)}
+    meta = {**meta, "files": files}
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+    if directory.exists():  # an incomplete shard from a killed build
+        shutil.rmtree(directory)
+    os.replace(tmp, directory)
+    return meta
+
+
+def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = print,
+                  max_new_shards: int | None = None) -> dict | None:
+    """Build (or resume building) the dataset of ``config`` under ``root``.
+
+    Args:
+      progress: called with one line per finished shard.
+      max_new_shards: stop after writing this many new shards (without a manifest): a build can
+        be done in parts; rerunning continues it.
+    Returns:
+      The manifest (also written to ``root/manifest.json``), or None if stopped early.
+    """
+    root = pathlib.Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    manifest_path = root / "manifest.json"
+    if manifest_path.exists():
+        existing = json.loads(manifest_path.read_text())
+        if existing.get("config") != json.loads(config.to_json()):
+            raise ValueError(f"{root} holds a dataset built with another config; use a new folder or delete {root}")
+    for stale in root.glob("*/.tmp-*"):  # half-written shards of a killed build
+        shutil.rmtree(stale)
+    source = make_source(config)
+    splits = split_scenes(config, source)
+    written = 0
+    manifest = {"schema_version": SCHEMA_VERSION, "config": json.loads(config.to_json()),
+                "fields": {k: {"dtype": d, "encoding": e} for k, (d, e) in FIELDS.items()},
+                "network_grid": dataclasses.asdict(config.network_grid), "splits": {}}
+    all_names = list(source.scene_names())
+    for split, names in splits.items():
+        shards, total = [], WindowStats()
+        for shard_index, first_scene in enumerate(range(0, len(names), config.scenes_per_shard)):
+            group = names[first_scene : first_scene + config.scenes_per_shard]
+            directory = root / split / f"shard-{shard_index:05d}"
+            meta = _shard_complete(directory)
+            if meta is None:
+                if max_new_shards is not None and written >= max_new_shards:
+                    return None
+                samples, stats, windows = [], WindowStats(), []
+                for name in group:
+                    scene = materialize(source.load_scene(name))
+                    scene_index = all_names.index(name)
+                    for w, first in enumerate(window_starts(len(scene), config)):
+                        key, rng = window_key_and_rng(config, scene_index, w)
+                        sample, window_stats = build_window(scene, first, config, key, rng)
+                        samples.append(sample)
+                        stats.add(window_stats)
+                        windows.append([name, first])
+                if not samples:
+                    raise ValueError(f"scenes {group} are too short for one window of {config.window_frames} frames")
+                meta = write_shard(directory, samples, {"count": len(samples), "scenes": group, "windows": windows,
+                                                        "stats": dataclasses.asdict(stats)})
+                written += 1
+                progress(f"[{split}] shard {shard_index} written: {len(group)} scenes, {meta['count']} sequences")
+            else:
+                progress(f"[{split}] shard {shard_index} already complete: {meta['count']} sequences")
+            total.add(WindowStats(**meta["stats"]))
+            shards.append({"name": directory.name, "count": meta["count"], "files": meta["files"]})
+        manifest["splits"][split] = {"scenes": names, "sequences": total.sequences, "shards": shards,
+                                     "stats": dataclasses.asdict(total), "summary": total.summary()}
+    tmp = root / f".tmp-manifest-{os.getpid()}.json"
+    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    os.replace(tmp, manifest_path)
+    return manifest

@@ -1,0 +1,193 @@
+"""Reading a built dataset: random access, deterministic shuffled batches, prefetch, host slices.
+
+    ds = SequenceDataset("out/datasets/quick", "train")
+    for batch in ds.batches(batch_size=4, seed=0, epoch=e):
+        batch["x"]      # (B, 10, h, w, 4) float32: DOGM [unknown, dynamic, static] + semantics
+        batch["map"]    # (B, h, w, 3) float32
+        batch["y"]      # (B, 6, h, w, 1) float32 vehicle targets
+
+Shards are memory-mapped, and each is checked against the manifest's SHA-256 the first time it
+is opened (``verify=True``), so a corrupt or truncated file fails with its name instead of
+feeding garbage to training. For multi-host data parallelism pass ``process_index`` and
+``process_count`` (``jax.process_index()``, ``jax.process_count()``): each process reads a
+disjoint, equally long slice of the same epoch permutation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pathlib
+import queue
+import threading
+
+import numpy as np
+
+from dogm_jax.data.build import FIELDS, SCHEMA_VERSION, SEMANTIC_SOURCES
+
+TARGETS = ("perceived", "all")
+
+
+class DatasetError(ValueError):
+    """A dataset on disk is missing, corrupt or of another schema (the message names the fix)."""
+
+
+def _rebuild_hint(root) -> str:
+    return (f"rebuild it: python -m experiments.make_dataset --config <its config> --out {root} "
+            "(complete shards are kept; delete a corrupt shard's folder first)")
+
+
+class SequenceDataset:
+    """One split of a dataset written by `dogm_jax.data.build.build_dataset`."""
+
+    def __init__(self, root, split: str = "train", verify: bool = True):
+        self.root = pathlib.Path(root)
+        manifest_path = self.root / "manifest.json"
+        if not manifest_path.is_file():
+            raise DatasetError(f"{manifest_path} not found: no complete dataset at {self.root}; {_rebuild_hint(self.root)}")
+        try:
+            self.manifest = json.loads(manifest_path.read_text())
+        except ValueError as error:
+            raise DatasetError(f"{manifest_path} is not valid JSON ({error}); {_rebuild_hint(self.root)}") from None
+        version = self.manifest.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise DatasetError(f"{manifest_path} has schema version {version}, this dogm_jax reads version "
+                               f"{SCHEMA_VERSION}; {_rebuild_hint(self.root)}")
+        if split not in self.manifest["splits"]:
+            raise DatasetError(f"{self.root} has no split {split!r}; it has {sorted(self.manifest['splits'])}")
+        self.split = split
+        self.verify = verify
+        self.shards = self.manifest["splits"][split]["shards"]
+        self._offsets = np.cumsum([0] + [s["count"] for s in self.shards])
+        self._open: dict[int, dict[str, np.ndarray]] = {}
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    @property
+    def summary(self) -> dict:
+        return self.manifest["splits"][self.split]["summary"]
+
+    def _shard(self, index: int) -> dict[str, np.ndarray]:
+        with self._lock:
+            if index not in self._open:
+                self._open[index] = self._load_shard(index)
+            return self._open[index]
+
+    def _load_shard(self, index: int) -> dict[str, np.ndarray]:
+        shard = self.shards[index]
+        directory = self.root / self.split / shard["name"]
+        arrays = {}
+        for field in FIELDS:
+            path = directory / f"{field}.npy"
+            expected = shard["files"].get(f"{field}.npy")
+            if expected is None:
+                raise DatasetError(f"the manifest lists no {field}.npy for {directory}; {_rebuild_hint(self.root)}")
+            if not path.is_file():
+                raise DatasetError(f"{path} is missing; {_rebuild_hint(self.root)}")
+            if path.stat().st_size != expected["bytes"]:
+                raise DatasetError(f"{path} has {path.stat().st_size} bytes, the manifest says {expected['bytes']} "
+                                   f"(truncated or replaced); {_rebuild_hint(self.root)}")
+            if self.verify:
+                digest = hashlib.sha256(path.read_bytes()).hexdigest()
+                if digest != expected["sha256"]:
+                    raise DatasetError(f"{path} is corrupt (SHA-256 differs from the manifest); {_rebuild_hint(self.root)}")
+            try:
+                arrays[field] = np.load(path, mmap_mode="r")
+            except ValueError as error:
+                raise DatasetError(f"{path} is not a readable .npy file ({error}); {_rebuild_hint(self.root)}") from None
+            if list(arrays[field].shape) != expected["shape"]:
+                raise DatasetError(f"{path} has shape {arrays[field].shape}, the manifest says {expected['shape']}; "
+                                   f"{_rebuild_hint(self.root)}")
+        return arrays
+
+    def raw(self, index: int) -> dict[str, np.ndarray]:
+        """Sequence ``index`` as stored (uint8 encodings, see `dogm_jax.data.build.FIELDS`)."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"sequence {index} out of range for {len(self)} sequences")
+        shard = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        arrays = self._shard(shard)
+        return {field: np.asarray(array[index - self._offsets[shard]]) for field, array in arrays.items()}
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        return decode(self.raw(index))
+
+    def batches(self, batch_size: int, seed: int = 0, epoch: int = 0, shuffle: bool = True,
+                drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
+                prefetch: int = 2, semantic_source: str = "annotations", target: str = "perceived"):
+        """Iterate over batches of decoded sequences (see `decode`), stacked on a leading axis,
+        plus ``index`` ``(B,)``: the sequences' positions in the split.
+
+        The order is a permutation drawn from ``(seed, epoch)`` (identity if not ``shuffle``);
+        process ``p`` of ``n`` takes positions ``p, p + n, ...`` of it, truncated so that every
+        process gets the same number of batches. ``prefetch`` batches are prepared by a
+        background thread.
+        """
+        if batch_size < 1 or process_count < 1 or not 0 <= process_index < process_count:
+            raise ValueError(f"batches needs batch_size >= 1 and 0 <= process_index < process_count, got "
+                             f"{batch_size}, {process_index}, {process_count}")
+        order = np.random.default_rng([seed, epoch]).permutation(len(self)) if shuffle else np.arange(len(self))
+        per_process = len(order) // process_count
+        mine = order[process_index::process_count][:per_process]
+        stop = (len(mine) // batch_size) * batch_size if drop_remainder else len(mine)
+        chunks = [mine[i : i + batch_size] for i in range(0, stop, batch_size)]
+
+        def make(chunk):
+            items = [decode(self.raw(int(i)), semantic_source, target) for i in chunk]
+            batch = {key: np.stack([item[key] for item in items]) for key in items[0]}
+            batch["index"] = np.asarray(chunk, np.int64)  # positions in this split
+            return batch
+
+        if prefetch <= 0:
+            yield from (make(c) for c in chunks)
+            return
+        buffer: queue.Queue = queue.Queue(maxsize=prefetch)
+        done = object()
+
+        def worker():
+            try:
+                for chunk in chunks:
+                    buffer.put(make(chunk))
+                buffer.put(done)
+            except BaseException as error:  # surfaced in the consumer
+                buffer.put(error)
+
+        threading.Thread(target=worker, daemon=True).start()
+        while True:
+            item = buffer.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+
+def decode(raw: dict[str, np.ndarray], semantic_source: str = "annotations", target: str = "perceived") -> dict:
+    """Model-ready float32 arrays from a stored sequence.
+
+    Returns a dict with ``x`` (10, h, w, 4) = DOGM + the semantics of ``semantic_source``
+    ("annotations" or "detector"); ``map`` (h, w, 3); ``y`` (6, h, w, 1) = the ``target``
+    variant ("perceived" or "all"); ``future_dogm`` (5, h, w, 3); ``drivable`` (h, w) and
+    ``other`` (6, h, w) float32 0/1; and the ``vehicle_*`` fields as stored.
+    """
+    if semantic_source not in SEMANTIC_SOURCES:
+        raise ValueError(f"semantic_source must be one of {SEMANTIC_SOURCES}, got {semantic_source!r}")
+    if target not in TARGETS:
+        raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+    scale = np.float32(1.0 / 255.0)
+    dogm = raw["dogm"].astype(np.float32) * scale
+    labels = raw["semantics"][SEMANTIC_SOURCES.index(semantic_source)].astype(np.float32) * scale
+    return {
+        "x": np.concatenate([dogm, labels[..., None]], axis=-1),
+        "map": raw["map"].astype(np.float32) * scale,
+        "y": raw[f"target_{target}"][..., None].astype(np.float32),
+        "future_dogm": raw["future_dogm"].astype(np.float32) * scale,
+        "drivable": raw["drivable"].astype(np.float32),
+        "other": raw["other"].astype(np.float32),
+        "vehicle_id": raw["vehicle_id"],
+        "vehicle_box": raw["vehicle_box"],
+        "vehicle_present": raw["vehicle_present"],
+        "vehicle_perceived": raw["vehicle_perceived"],
+        "vehicle_dynamic": raw["vehicle_dynamic"],
+    }

@@ -1,0 +1,139 @@
+"""Host-side rasterisation onto a `GridSpec` (NumPy): polygons, boxes, polylines, the map raster,
+and area-preserving resizing.
+
+Rule for every binary raster: a cell is set when its *centre* lies inside the shape (the same rule
+as the jittable `dogm_jax.geometry` masks, which serve code inside `jit`). Shapes are rasterised
+directly at the resolution they are needed at (filter grid or network grid) rather than resampled,
+so a box stays a box at any size. Probability images are resized with `area_resize`, which
+averages exactly the source area under each output cell (mass is preserved).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.path import Path
+
+from dogm_jax import geometry
+from dogm_jax.data.source import VectorMap
+from dogm_jax.grid import GridSpec
+
+
+def polygon_cells(grid: GridSpec, polygon) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, cols)`` of the cells whose centres lie inside a simple polygon ``(V, 2)`` (grid frame)."""
+    polygon = np.asarray(polygon, np.float64)
+    row_f, col_f = grid.cell_of(polygon)
+    r0, r1 = max(int(np.floor(row_f.min())), 0), min(int(np.ceil(row_f.max())), grid.rows - 1)
+    c0, c1 = max(int(np.floor(col_f.min())), 0), min(int(np.ceil(col_f.max())), grid.cols - 1)
+    if r0 > r1 or c0 > c1:
+        return np.zeros((0,), np.int64), np.zeros((0,), np.int64)
+    rows, cols = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
+    centers = np.stack([grid.x_max_m - (rows + 0.5) * grid.resolution_m, grid.y_max_m - (cols + 0.5) * grid.resolution_m], -1)
+    inside = Path(polygon).contains_points(centers.reshape(-1, 2)).reshape(rows.shape)
+    return rows[inside], cols[inside]
+
+
+def polygons_mask(grid: GridSpec, polygons) -> np.ndarray:
+    """``(H, W)`` bool union of polygons (each ``(V, 2)``, grid frame)."""
+    mask = np.zeros(grid.shape, bool)
+    for polygon in polygons:
+        mask[polygon_cells(grid, polygon)] = True
+    return mask
+
+
+def boxes_mask(grid: GridSpec, boxes) -> np.ndarray:
+    """``(H, W)`` bool union of boxes ``(K, >=5)`` (grid frame)."""
+    boxes = np.asarray(boxes, np.float64)
+    if boxes.size == 0:
+        return np.zeros(grid.shape, bool)
+    return polygons_mask(grid, geometry.box_corners(boxes.reshape(-1, boxes.shape[-1]), xp=np))
+
+
+def polyline_mask(grid: GridSpec, lines, width_m: float) -> np.ndarray:
+    """``(H, W)`` bool: cells within ``width_m / 2`` of any polyline segment (lines ``(L, 2)``)."""
+    mask = np.zeros(grid.shape, bool)
+    for line in lines:
+        for quad in _segment_quads(np.asarray(line, np.float64), 0.5 * width_m):
+            mask[polygon_cells(grid, quad)] = True
+    return mask
+
+
+def _segment_quads(line, half_width):
+    """One rectangle ``(4, 2)`` per segment of a polyline, slightly extended to close the joints."""
+    d = np.diff(line, axis=0)
+    length = np.linalg.norm(d, axis=1)
+    keep = length > 1e-9
+    a, d, length = line[:-1][keep], d[keep], length[keep]
+    u = d / length[:, None]
+    n = np.stack([-u[:, 1], u[:, 0]], -1) * half_width
+    a = a - u * half_width
+    b = a + d + 2 * u * half_width
+    return np.stack([a + n, a - n, b - n, b + n], 1)
+
+
+def direction_code(heading_rad) -> np.ndarray:
+    """Lane direction encoding of the map's third channel (see `map_raster`)."""
+    fraction = np.mod(np.asarray(heading_rad) + 0.5 * np.pi, 2.0 * np.pi) / (2.0 * np.pi)
+    return 0.1 + 0.9 * fraction
+
+
+def map_raster(grid: GridSpec, vector_map: VectorMap, world_to_grid, line_width_m: float = 0.3,
+               lane_half_width_m: float = 1.75) -> np.ndarray:
+    """The 3-channel map raster ``(H, W, 3)`` float32 in the grid frame.
+
+    Channels:
+      0. drivable area (1 inside a drivable polygon);
+      1. lane dividers and road edges (1 within ``max(line_width_m, 1.5 * resolution) / 2`` of them);
+      2. lane direction: within ``lane_half_width_m`` of a lane centre line, the direction of travel
+         ``theta`` (grid frame: 0 = heading up / ahead, counter-clockwise positive) encoded as
+         ``0.1 + 0.9 * ((theta + pi/2) mod 2 pi) / (2 pi)``: ahead 0.325, left 0.55, towards the
+         ego (oncoming) 0.775, right 0.1 (just above) / 1.0 (just below): the seam sits on traffic
+         crossing to the right, the rarest direction on a straight road. 0 off lanes. Where lanes
+         overlap, the last lane in the map wins.
+
+    Args:
+      world_to_grid: ``(4, 4)`` world -> grid frame transform.
+    """
+    from dogm_jax.data.frames import points_to_frame  # frames imports source only; no cycle
+
+    raster = np.zeros(grid.shape + (3,), np.float32)
+    raster[..., 0] = polygons_mask(grid, [points_to_frame(world_to_grid, p) for p in vector_map.drivable_area])
+    lines = [points_to_frame(world_to_grid, line) for line in (*vector_map.lane_dividers, *vector_map.road_edges)]
+    raster[..., 1] = polyline_mask(grid, lines, max(line_width_m, 1.5 * grid.resolution_m))
+    rotation = np.arctan2(world_to_grid[1, 0], world_to_grid[0, 0])
+    for line, heading in zip(vector_map.lane_centerlines, vector_map.lane_headings):
+        local = points_to_frame(world_to_grid, line)
+        if not _near_grid(grid, local, lane_half_width_m):
+            continue
+        # Per segment: the heading at its start vertex.
+        quads = _segment_quads(local, lane_half_width_m)
+        codes = direction_code(np.asarray(heading)[:-1][np.linalg.norm(np.diff(local, axis=0), axis=1) > 1e-9] + rotation)
+        for quad, code in zip(quads, codes):
+            raster[..., 2][polygon_cells(grid, quad)] = code
+    return raster
+
+
+def _near_grid(grid: GridSpec, points, margin) -> bool:
+    return bool(np.any((points[:, 0] > grid.x_min_m - margin) & (points[:, 0] < grid.x_max_m + margin)
+                       & (points[:, 1] > grid.y_min_m - margin) & (points[:, 1] < grid.y_max_m + margin)))
+
+
+def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+    """``(n_out, n_in)``: fraction of each output cell covered by each input cell (rows sum to 1)."""
+    edges_in = np.arange(n_in + 1) / n_in
+    edges_out = np.arange(n_out + 1) / n_out
+    lo = np.maximum(edges_out[:-1, None], edges_in[None, :-1])
+    hi = np.minimum(edges_out[1:, None], edges_in[None, 1:])
+    return np.clip(hi - lo, 0.0, None) * n_out
+
+
+def area_resize(image, size: tuple[int, int]) -> np.ndarray:
+    """Area-preserving resize of ``(..., H, W, C)`` to ``(..., h, w, C)`` (float32).
+
+    Each output cell is the mean of the input over its footprint (fractional overlaps weighted
+    exactly), so the total of any channel scales by ``(h * w) / (H * W)``, i.e. probability mass
+    and vehicle area are preserved in metres.
+    """
+    image = np.asarray(image, np.float32)
+    rows = _area_weights(image.shape[-3], size[0]).astype(np.float32)
+    cols = _area_weights(image.shape[-2], size[1]).astype(np.float32)
+    return np.einsum("ih,...hwc,jw->...ijc", rows, image, cols, optimize=True).astype(np.float32)

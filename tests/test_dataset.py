@@ -1,0 +1,198 @@
+"""The sequence dataset: contract shapes, the perceived and semantic rules, resizing, atomic and
+resumable builds, corruption and schema checks, and the loader."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from dogm_jax import geometry
+from dogm_jax.data import raster
+from dogm_jax.data.build import FIELDS, BuildConfig, box_perceived, build_dataset, window_starts
+from dogm_jax.data.frames import boxes_to_frame, world_to_frame
+from dogm_jax.data.loader import DatasetError, SequenceDataset
+from dogm_jax.data.semantics import semantic_channel
+from dogm_jax.filter import FilterParams
+from dogm_jax.grid import GridSpec
+from dogm_jax.sim.lidar import LidarSpec
+from dogm_jax.sim.scene import SimConfig, SimSource
+
+TINY = BuildConfig(
+    name="tiny",
+    sim=SimConfig(scene_types=("urban", "intersection"), duration_s=4.0,
+                  lidar=LidarSpec(num_rings=16, num_azimuth=500)),
+    num_train_scenes=2,
+    num_val_scenes=1,
+    seed=7,
+    filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.5), num_particles=2**13,
+                        num_birth_particles=2**11, num_azimuth_bins=360),
+    warmup_frames=5,
+    network_size=32,
+    scenes_per_shard=1,
+)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "tiny"
+    manifest = build_dataset(TINY, root, progress=lambda line: None)
+    return root, manifest
+
+
+def test_windows_follow_the_paper_shape():
+    config = dataclasses.replace(TINY, warmup_frames=10, sim=dataclasses.replace(TINY.sim, duration_s=20.0))
+    starts = window_starts(201, config)
+    # 10 warm-up frames, then non-overlapping 3.5 s windows: about five per 20 s scene.
+    assert starts == [10, 45, 80, 115, 150]
+    assert config.window_frames == 10 + 10 + 25
+
+
+def test_fields_have_the_contract_shapes_and_dtypes(built):
+    root, manifest = built
+    ds = SequenceDataset(root, "train")
+    assert len(ds) == manifest["splits"]["train"]["sequences"] >= 2
+    h = w = TINY.network_size
+    raw = ds.raw(0)
+    expected = {"dogm": (10, h, w, 3), "semantics": (2, 10, h, w), "map": (h, w, 3), "target_perceived": (6, h, w),
+                "target_all": (6, h, w), "future_dogm": (5, h, w, 3), "drivable": (h, w), "other": (6, h, w),
+                "vehicle_id": (TINY.max_vehicles,), "vehicle_box": (TINY.max_vehicles, 6, 6)}
+    for name, shape in expected.items():
+        assert raw[name].shape == shape, name
+    for name, (dtype, _) in FIELDS.items():
+        assert raw[name].dtype == np.dtype(dtype), name
+    item = ds[0]
+    assert item["x"].shape == (10, h, w, 4) and item["x"].dtype == np.float32
+    assert item["y"].shape == (6, h, w, 1) and set(np.unique(item["y"])) <= {0.0, 1.0}
+    assert 0.0 <= item["x"].min() and item["x"].max() <= 1.0
+    # DOGM channels plus free never exceed 1; the map has drivable area and lane directions.
+    assert np.all(item["x"][..., :3].sum(-1) <= 1.0 + 3 / 255)
+    assert item["map"][..., 0].mean() > 0.05 and (item["map"][..., 2] > 0).any()
+    # Perceived vehicles are a subset of all vehicles, at every target time.
+    assert np.all(raw["target_perceived"] <= raw["target_all"])
+    assert raw["vehicle_perceived"].sum() >= 1
+
+
+def test_ego_box_is_in_every_target(built):
+    root, _ = built
+    ds = SequenceDataset(root, "train")
+    meta = json.loads((root / "train" / ds.shards[0]["name"] / "meta.json").read_text())
+    scene_name, first = meta["windows"][0]
+    scene = SimSource(TINY.num_train_scenes + TINY.num_val_scenes, TINY.seed, TINY.sim).load_scene(scene_name)
+    to_grid = world_to_frame(scene.frames[first].ego_pose)
+    raw = ds.raw(0)
+    present = first + TINY.input_frames - 1
+    for j in range(TINY.num_targets):
+        ego = boxes_to_frame(to_grid, scene.frames[present + 5 * j].ego_box)
+        ego_cells = raster.boxes_mask(TINY.network_grid, ego)
+        assert ego_cells.sum() > 0
+        for name in ("target_perceived", "target_all"):
+            assert np.all(raw[name][j][ego_cells] == 1), (name, j)
+
+
+def test_perceived_rule_on_a_hand_made_grid():
+    grid = GridSpec(0.0, 10.0, -5.0, 5.0, 0.5)
+    occupied = np.zeros(grid.shape, bool)
+    box = np.array([5.0, 0.0, 0.0, 2.0, 1.0, 1.5])
+    assert not box_perceived(grid, occupied, box)
+    # One occupied cell inside the box makes it perceived; one just outside does not.
+    row, col = 9, 10  # centre x = 5.25, y = -0.25: inside
+    outside = np.zeros(grid.shape, bool)
+    outside[5, 10] = True  # x = 7.25: beyond the box's front (x <= 6)
+    assert not box_perceived(grid, outside, box)
+    occupied[row, col] = True
+    assert box_perceived(grid, occupied, box)
+
+
+def test_semantic_rule_on_hand_made_cells():
+    static = np.array([0.5, 0.2, 0.2, 0.0, 0.5])
+    dynamic = np.array([0.0, 0.2, 0.0, 0.4, 0.5])
+    vehicle = np.array([True, True, True, True, False])
+    # Paper rule: static or dynamic above 0.3, and the source says vehicle.
+    np.testing.assert_array_equal(semantic_channel(static, dynamic, vehicle), [True, False, False, True, False])
+    # The occupied rule counts static + dynamic: 0.2 + 0.2 > 0.3.
+    np.testing.assert_array_equal(semantic_channel(static, dynamic, vehicle, rule="occupied"), [True, True, False, True, False])
+    with pytest.raises(ValueError, match="rule"):
+        semantic_channel(static, dynamic, vehicle, rule="max")
+
+
+def test_resizing_preserves_vehicle_area():
+    fine, coarse = GridSpec.paper(), GridSpec(-10.0, 50.0, -30.0, 30.0, 60.0 / 256)
+    boxes = np.array([[12.3, 4.1, 0.4, 4.6, 1.9, 1.6], [30.0, -7.7, 2.0, 10.5, 2.5, 3.5], [3.0, 0.2, -1.2, 4.1, 1.8, 1.5]])
+    mask = raster.boxes_mask(fine, boxes).astype(np.float32)
+    resized = raster.area_resize(mask[..., None], coarse.shape)[..., 0]
+    area = lambda m, g: float(m.sum()) * g.resolution_m**2
+    assert area(resized, coarse) == pytest.approx(area(mask, fine), rel=1e-4)  # exact up to float32
+    true_area = float(np.sum(boxes[:, 3] * boxes[:, 4]))
+    assert area(mask, fine) == pytest.approx(true_area, rel=0.02)
+    # Binary masks are rasterised directly at the coarse grid: area within a cell-size tolerance.
+    assert area(raster.boxes_mask(coarse, boxes), coarse) == pytest.approx(true_area, rel=0.1)
+
+
+def test_killed_build_resumes_to_the_same_bytes(built, tmp_path):
+    _, reference = built
+    root = tmp_path / "resumed"
+    assert build_dataset(TINY, root, progress=lambda line: None, max_new_shards=1) is None  # "killed"
+    assert not (root / "manifest.json").exists()
+    # A half-written shard of the killed process must be neither visible nor reused.
+    half = root / "train" / ".tmp-shard-00001-999"
+    half.mkdir(parents=True)
+    (half / "dogm.npy").write_bytes(b"partial")
+    resumed = build_dataset(TINY, root, progress=lambda line: None)
+    assert resumed == reference
+    assert not half.exists()
+
+
+def test_different_seed_gives_a_different_dataset(built, tmp_path):
+    _, reference = built
+    config = dataclasses.replace(TINY, seed=8, num_train_scenes=1, num_val_scenes=0)
+    other = build_dataset(config, tmp_path / "other", progress=lambda line: None)
+    a = reference["splits"]["train"]["shards"][0]["files"]["dogm.npy"]["sha256"]
+    b = other["splits"]["train"]["shards"][0]["files"]["dogm.npy"]["sha256"]
+    assert a != b
+
+
+def test_corrupt_shard_and_schema_mismatch_are_detected(built, tmp_path):
+    root, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    target = copy / "train" / "shard-00000" / "target_all.npy"
+    data = bytearray(target.read_bytes())
+    data[-1] ^= 0xFF
+    target.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="target_all.npy is corrupt"):
+        SequenceDataset(copy, "train")[0]
+    target.write_bytes(bytes(data[:-10]))
+    with pytest.raises(DatasetError, match="target_all.npy has .* bytes"):
+        SequenceDataset(copy, "train", verify=False)[0]
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["schema_version"] = 999
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="schema version 999"):
+        SequenceDataset(copy, "train")
+    with pytest.raises(DatasetError, match="not found"):
+        SequenceDataset(tmp_path / "nothing", "train")
+    with pytest.raises(ValueError, match="another config"):
+        build_dataset(dataclasses.replace(TINY, seed=99), root, progress=lambda line: None)
+
+
+def test_loader_shuffles_deterministically_and_slices_per_process(built):
+    root, _ = built
+    ds = SequenceDataset(root, "train")
+    order = lambda batches: [int(i) for b in batches for i in b["index"]]
+    first = order(ds.batches(1, seed=3, epoch=0))
+    assert first == order(ds.batches(1, seed=3, epoch=0))  # same seed and epoch: same order
+    assert sorted(first) == list(range(len(ds)))
+    assert len({tuple(order(ds.batches(1, seed=3, epoch=e))) for e in range(6)}) > 1  # epochs reshuffle
+    # Two processes: disjoint, equally long slices of the same epoch.
+    halves = [order(ds.batches(1, seed=3, epoch=0, process_index=p, process_count=2, prefetch=0)) for p in (0, 1)]
+    assert len(halves[0]) == len(halves[1]) == len(ds) // 2
+    assert not set(halves[0]) & set(halves[1])
+    # Random access agrees with the batches.
+    item = ds[first[0]]
+    np.testing.assert_array_equal(next(ds.batches(1, seed=3, epoch=0))["x"][0], item["x"])
+    batch = next(ds.batches(2, seed=0, semantic_source="detector", target="all"))
+    assert batch["x"].shape == (2, 10, 32, 32, 4) and batch["y"].shape == (2, 6, 32, 32, 1)
+    with pytest.raises(ValueError, match="semantic_source"):
+        next(ds.batches(1, semantic_source="lidar"))
