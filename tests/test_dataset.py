@@ -196,3 +196,32 @@ def test_loader_shuffles_deterministically_and_slices_per_process(built):
     assert batch["x"].shape == (2, 10, 32, 32, 4) and batch["y"].shape == (2, 6, 32, 32, 1)
     with pytest.raises(ValueError, match="semantic_source"):
         next(ds.batches(1, semantic_source="lidar"))
+
+
+def test_batched_filtering_agrees_with_one_window_at_a_time():
+    """vmap over windows vs one window per call.
+
+    Not bitwise: XLA sums the particle weights in a different order for a batch, and a
+    resampling decision at a boundary flips; the particle filter then follows another (equally
+    likely) sample path. So the check is statistical: the same cells free / static / dynamic /
+    unknown-dominant almost everywhere, and a small mean difference.
+    """
+    config = dataclasses.replace(TINY, sim=dataclasses.replace(TINY.sim, duration_s=5.0))
+    source = SimSource(1, config.seed, config.sim)
+    from dogm_jax.data.build import filter_windows, materialize, window_key_and_rng
+
+    scene = materialize(source.load_scene("sim-0000"))
+    first = window_starts(len(scene), config)[0]
+    firsts = [first, first + 5]  # two windows (overlapping is fine for this check)
+    keys = [window_key_and_rng(config, 0, w)[0] for w in range(2)]
+    with pytest.raises(ValueError, match="needs frames"):
+        filter_windows(scene, [first + 20], config, keys[:1])
+    batched = filter_windows(scene, firsts, config, keys)
+    dominant = lambda image: np.argmax(np.concatenate([1.0 - image.sum(-1, keepdims=True), image], -1), -1)
+    for first, key, (to_grid, inputs, future) in zip(firsts, keys, batched):
+        single_to_grid, single_inputs, single_future = filter_windows(scene, [first], config, [key])[0]
+        np.testing.assert_allclose(to_grid, single_to_grid)
+        for ours, theirs in ((inputs, single_inputs), (future, single_future)):
+            agreement = float(np.mean(dominant(ours) == dominant(theirs)))
+            mean_difference = float(np.abs(ours - theirs).mean())
+            assert agreement > 0.97 and mean_difference < 0.02, (agreement, mean_difference)

@@ -44,6 +44,7 @@ import shutil
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dogm_jax import geometry
@@ -94,6 +95,8 @@ class BuildConfig:
     other_categories: object classes of the ``other`` mask.
     max_vehicles: per-sequence vehicle slots of the evaluation fields (error if exceeded).
     scenes_per_shard: scenes per shard (the unit of resumption).
+    filter_batch: windows of a scene filtered together under `jax.vmap`; 0 = automatic (1 on
+      CPU, where a batch is slower per window, all of a scene's windows on an accelerator).
     """
 
     name: str = "quick"
@@ -115,6 +118,7 @@ class BuildConfig:
     other_categories: tuple[str, ...] = tuple(c for c in OBJECT_CLASSES)
     max_vehicles: int = 128
     scenes_per_shard: int = 4
+    filter_batch: int = 0
 
     def __post_init__(self):
         if self.source != "sim":
@@ -126,6 +130,8 @@ class BuildConfig:
                      "network_size", "max_vehicles", "scenes_per_shard"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BuildConfig.{name} must be >= 1")
+        if self.filter_batch < 0:
+            raise ValueError("BuildConfig.filter_batch must be >= 0 (0 = automatic)")
         if self.semantic_rule not in semantics.SEMANTIC_RULES:
             raise ValueError(f"BuildConfig.semantic_rule must be one of {semantics.SEMANTIC_RULES}")
         if not 0.0 < self.occupied_threshold < 1.0:
@@ -202,25 +208,55 @@ def box_perceived(grid: GridSpec, occupied, box) -> bool:
     return bool(np.asarray(occupied)[raster.polygon_cells(grid, geometry.box_corners(box, xp=np))].any())
 
 
-def filter_window(scene: Scene, first: int, config: BuildConfig, key):
-    """Run the filter over one window in its grid frame.
+def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys) -> list[tuple]:
+    """Run the filter over windows of a scene, each in its own grid frame.
+
+    One window runs as the jitted `run` (a `lax.scan` over its frames); several run together as
+    ``jax.vmap(run)`` over a batch (what a GPU wants; on a 2-core CPU a batch is slower per
+    window, so CPU builds use batches of one, see `BuildConfig.filter_batch`).
 
     Returns:
-      ``(to_grid, inputs, future)``: world -> grid transform, the DOGM images ``(10, H, W, 3)``
-      of the input frames and ``(num_targets - 1, H, W, 3)`` at the future target times.
+      Per window ``(to_grid, inputs, future)``: world -> grid transform, the DOGM images
+      ``(10, H, W, 3)`` of the input frames and ``(num_targets - 1, H, W, 3)`` at the future
+      target times.
     """
-    start = first - config.warmup_frames
-    frames = scene.frames[start : start + config.window_frames]
-    origin = scene.frames[first].ego_pose
-    seq = filter_input(frames, origin)
     params = config.filter
+    origins = [scene.frames[first].ego_pose for first in firsts]
+    windows = [scene.frames[first - config.warmup_frames : first - config.warmup_frames + config.window_frames] for first in firsts]
+    for first, frames in zip(firsts, windows):
+        if first < config.warmup_frames or len(frames) != config.window_frames:
+            raise ValueError(f"scene {scene.name!r}: a window at frame {first} needs frames {first - config.warmup_frames} "
+                             f"... {first - config.warmup_frames + config.window_frames - 1}, the scene has {len(scene.frames)}")
+    num_points = max(len(f.points) for frames in windows for f in frames)
+    seqs = [filter_input(frames, origin, num_points) for frames, origin in zip(windows, origins)]
     n_in = config.warmup_frames + config.input_frames
-    k_in, k_future = jax.random.split(key)
-    state, out_in = run(init(params), seq.points[:n_in], seq.mask[:n_in], seq.sensor_poses[:n_in], seq.dts[:n_in], params, k_in)
-    _, out_future = run(state, seq.points[n_in:], seq.mask[n_in:], seq.sensor_poses[n_in:], seq.dts[n_in:], params, k_future)
+    split_keys = [jax.random.split(key) for key in keys]
     future_index = np.arange(1, config.num_targets) * config.target_step_frames - 1
-    inputs = np.asarray(out_in.image[config.warmup_frames:])
-    return world_to_frame(origin), inputs, np.asarray(out_future.image)[future_index]
+
+    def segment(state, arrays, keys_, batched):
+        if not batched:
+            return run(state, *arrays, params, keys_)
+        return jax.vmap(run, in_axes=(0, 0, 0, 0, 0, None, 0))(state, *arrays, params, keys_)
+
+    batched = len(firsts) > 1
+    stack = (lambda xs: np.stack(xs)) if batched else (lambda xs: xs[0])
+    inputs_in = tuple(stack([getattr(q, f)[:n_in] for q in seqs]) for f in ("points", "mask", "sensor_poses", "dts"))
+    inputs_future = tuple(stack([getattr(q, f)[n_in:] for q in seqs]) for f in ("points", "mask", "sensor_poses", "dts"))
+    state0 = init(params)
+    if batched:
+        state0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(firsts),) + a.shape), state0)
+    keys_in, keys_future = (jnp.stack([k[i] for k in split_keys]) if batched else split_keys[0][i] for i in (0, 1))
+    state, out_in = segment(state0, inputs_in, keys_in, batched)
+    _, out_future = segment(state, inputs_future, keys_future, batched)
+    images_in = np.asarray(out_in.image).reshape((len(firsts), n_in) + params.grid.shape + (3,))
+    images_future = np.asarray(out_future.image).reshape((len(firsts), -1) + params.grid.shape + (3,))
+    return [(world_to_frame(origin), images_in[b, config.warmup_frames:], images_future[b, future_index])
+            for b, origin in enumerate(origins)]
+
+
+def filter_window(scene: Scene, first: int, config: BuildConfig, key):
+    """`filter_windows` for one window (no batching)."""
+    return filter_windows(scene, [first], config, [key])[0]
 
 
 def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.random.Generator, filtered=None):
@@ -413,12 +449,18 @@ def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = p
                 for name in group:
                     scene = materialize(source.load_scene(name))
                     scene_index = all_names.index(name)
-                    for w, first in enumerate(window_starts(len(scene), config)):
-                        key, rng = window_key_and_rng(config, scene_index, w)
-                        sample, window_stats = build_window(scene, first, config, key, rng)
-                        samples.append(sample)
-                        stats.add(window_stats)
-                        windows.append([name, first])
+                    firsts = window_starts(len(scene), config)
+                    keys_rngs = [window_key_and_rng(config, scene_index, w) for w in range(len(firsts))]
+                    batch = config.filter_batch or (1 if jax.default_backend() == "cpu" else len(firsts))
+                    for b in range(0, len(firsts), batch):
+                        chunk = list(range(b, min(b + batch, len(firsts))))
+                        filtered = filter_windows(scene, [firsts[w] for w in chunk], config, [keys_rngs[w][0] for w in chunk])
+                        for w, result in zip(chunk, filtered):
+                            key, rng = keys_rngs[w]
+                            sample, window_stats = build_window(scene, firsts[w], config, key, rng, filtered=result)
+                            samples.append(sample)
+                            stats.add(window_stats)
+                            windows.append([name, firsts[w]])
                 if not samples:
                     raise ValueError(f"scenes {group} are too short for one window of {config.window_frames} frames")
                 meta = write_shard(directory, samples, {"count": len(samples), "scenes": group, "windows": windows,
