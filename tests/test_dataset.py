@@ -12,7 +12,7 @@ from dogm_jax import geometry
 from dogm_jax.data import raster
 from dogm_jax.data.build import FIELDS, BuildConfig, box_perceived, build_dataset, window_starts
 from dogm_jax.data.frames import boxes_to_frame, world_to_frame
-from dogm_jax.data.loader import DatasetError, SequenceDataset
+from dogm_jax.data.loader import DatasetError, SequenceDataset, vehicle_masks
 from dogm_jax.data.semantics import semantic_channel
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
@@ -72,6 +72,11 @@ def test_fields_have_the_contract_shapes_and_dtypes(built):
     # Perceived vehicles are a subset of all vehicles, at every target time.
     assert np.all(raw["target_perceived"] <= raw["target_all"])
     assert raw["vehicle_perceived"].sum() >= 1
+    # Per-vehicle masks of the perceived vehicles lie inside the perceived target.
+    masks = vehicle_masks(raw, ds.network_grid)
+    perceived = raw["vehicle_perceived"][: len(masks)].astype(bool)
+    assert masks.shape[1:] == (6, h, w) and masks[perceived].any()
+    assert np.all(raw["target_perceived"].astype(bool)[masks[perceived].any(0)])
 
 
 def test_ego_box_is_in_every_target(built):

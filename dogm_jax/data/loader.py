@@ -23,7 +23,9 @@ import threading
 
 import numpy as np
 
+from dogm_jax.data import raster
 from dogm_jax.data.build import FIELDS, SCHEMA_VERSION, SEMANTIC_SOURCES
+from dogm_jax.grid import GridSpec
 
 TARGETS = ("perceived", "all")
 
@@ -64,6 +66,11 @@ class SequenceDataset:
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
+
+    @property
+    def network_grid(self) -> GridSpec:
+        """The grid of the stored arrays (the filter grid's extent at the network resolution)."""
+        return GridSpec(**self.manifest["network_grid"])
 
     @property
     def summary(self) -> dict:
@@ -191,3 +198,19 @@ def decode(raw: dict[str, np.ndarray], semantic_source: str = "annotations", tar
         "vehicle_perceived": raw["vehicle_perceived"],
         "vehicle_dynamic": raw["vehicle_dynamic"],
     }
+
+
+def vehicle_masks(sample: dict, grid: GridSpec) -> np.ndarray:
+    """Per-vehicle masks ``(V, T, h, w)`` bool at the target times, from a sequence's stored boxes.
+
+    V counts the sequence's real vehicles (``vehicle_id >= 0``), in slot order; a vehicle absent
+    at a target time has an empty mask there. ``grid``: `SequenceDataset.network_grid`.
+    """
+    count = int(np.sum(np.asarray(sample["vehicle_id"]) >= 0))
+    boxes, present = np.asarray(sample["vehicle_box"]), np.asarray(sample["vehicle_present"])
+    masks = np.zeros((count, boxes.shape[1]) + grid.shape, bool)
+    for v in range(count):
+        for t in range(boxes.shape[1]):
+            if present[v, t]:
+                masks[v, t] = raster.boxes_mask(grid, boxes[v, t][None])
+    return masks
