@@ -2,7 +2,8 @@
 
     python -m experiments.make_dataset --config experiments/configs/quick.py [--out out/datasets/quick]
 
-A config file defines ``get_config() -> dogm_jax.data.build.BuildConfig``. Prints a line per
+A config file defines ``get_config()`` returning a `dogm_jax.train.loop.ExperimentConfig` (its
+``data`` part is built) or a bare `dogm_jax.data.build.BuildConfig`. Prints a line per
 shard and, at the end, a summary per split: sequences, vehicles perceived, the dynamic share of
 them, the simulated detector's IoU / precision against the annotations, and the disk size.
 """
@@ -17,8 +18,8 @@ import time
 from dogm_jax.data.build import BuildConfig, build_dataset
 
 
-def load_config(path) -> BuildConfig:
-    """``get_config()`` of a config file, checked."""
+def load_experiment(path):
+    """``get_config()`` of a config file: an `ExperimentConfig` (or a bare `BuildConfig`)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise SystemExit(f"config file {path} not found (configs live in experiments/configs/)")
@@ -27,9 +28,21 @@ def load_config(path) -> BuildConfig:
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise SystemExit(f"{path} defines no get_config(); it must return a dogm_jax.data.build.BuildConfig")
-    config = module.get_config()
+    return module.get_config()
+
+
+def load_config(path) -> BuildConfig:
+    """The dataset part of a config file."""
+    return dataset_config(load_experiment(path), path)
+
+
+def dataset_config(config, path="the config") -> BuildConfig:
+    from dogm_jax.train.loop import ExperimentConfig
+
+    if isinstance(config, ExperimentConfig):
+        return config.data
     if not isinstance(config, BuildConfig):
-        raise SystemExit(f"{path}: get_config() returned {type(config).__name__}, expected BuildConfig")
+        raise SystemExit(f"{path}: get_config() returned {type(config).__name__}, expected ExperimentConfig or BuildConfig")
     return config
 
 
@@ -52,8 +65,10 @@ def main(argv=None):
     parser.add_argument("--config", required=True, help="a config file, e.g. experiments/configs/quick.py")
     parser.add_argument("--out", help="dataset folder (default out/datasets/<config name>)")
     args = parser.parse_args(argv)
-    config = load_config(args.config)
-    root = pathlib.Path(args.out or f"out/datasets/{config.name}")
+    experiment = load_experiment(args.config)
+    config = dataset_config(experiment, args.config)
+    default_dir = getattr(experiment, "dataset_dir", f"out/datasets/{config.name}")
+    root = pathlib.Path(args.out or default_dir)
     total_shards = sum(-(-n // config.scenes_per_shard) for n in (config.num_train_scenes, config.num_val_scenes))
     print(f"building {config.name}: {config.num_train_scenes} train + {config.num_val_scenes} val scenes in "
           f"{total_shards} shards -> {root}", flush=True)

@@ -1,13 +1,22 @@
 """Shared small configurations: tiny grids and few particles keep every test fast on 2 cores."""
 
+import tempfile
+
 import jax
 import numpy as np
 import pytest
 
+from dogm_jax.data.build import BuildConfig, build_dataset
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
 from dogm_jax.sim import synthetic
 from dogm_jax.sim.lidar import LidarSpec
+from dogm_jax.sim.scene import SimConfig
+
+# Identical programs compiled by several tests (each builds its own jitted step) are compiled
+# once per session: XLA's CPU compile of a train step takes ~10 s.
+jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="dogm_jax_test_cache_"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # 30 m x 30 m at 0.2 m (150 x 150), sensor at the origin, 5 m behind the grid's far... near edge.
 SMALL_GRID = GridSpec(-5.0, 25.0, -15.0, 15.0, 0.2)
@@ -43,3 +52,28 @@ def box_world(*boxes):
     """BoxWorld from tuples ``(cx, cy, yaw, length, width, height, vx, vy)``."""
     arr = np.asarray(boxes, np.float32)
     return synthetic.BoxWorld(arr[:, :6], arr[:, 6:8])
+
+
+# A dataset small enough to build in seconds: 3 short scenes (one window each), a 0.5 m filter
+# grid, a 32 x 32 network grid.
+TINY = BuildConfig(
+    name="tiny",
+    sim=SimConfig(scene_types=("urban", "intersection"), duration_s=4.0,
+                  lidar=LidarSpec(num_rings=16, num_azimuth=500)),
+    num_train_scenes=2,
+    num_val_scenes=1,
+    seed=7,
+    filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.5), num_particles=2**13,
+                        num_birth_particles=2**11, num_azimuth_bins=360),
+    warmup_frames=5,
+    network_size=32,
+    scenes_per_shard=1,
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """``(root, manifest)`` of the TINY dataset, built once per test session."""
+    root = tmp_path_factory.mktemp("data") / "tiny"
+    manifest = build_dataset(TINY, root, progress=lambda line: None)
+    return root, manifest

@@ -8,37 +8,20 @@ import shutil
 import numpy as np
 import pytest
 
+from conftest import TINY
+
 from dogm_jax import geometry
 from dogm_jax.data import raster
-from dogm_jax.data.build import FIELDS, BuildConfig, box_perceived, build_dataset, window_starts
+from dogm_jax.data.build import FIELDS, box_perceived, build_dataset, window_starts
 from dogm_jax.data.frames import boxes_to_frame, world_to_frame
 from dogm_jax.data.loader import DatasetError, SequenceDataset, vehicle_masks
 from dogm_jax.data.semantics import semantic_channel
-from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
-from dogm_jax.sim.lidar import LidarSpec
-from dogm_jax.sim.scene import SimConfig, SimSource
-
-TINY = BuildConfig(
-    name="tiny",
-    sim=SimConfig(scene_types=("urban", "intersection"), duration_s=4.0,
-                  lidar=LidarSpec(num_rings=16, num_azimuth=500)),
-    num_train_scenes=2,
-    num_val_scenes=1,
-    seed=7,
-    filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.5), num_particles=2**13,
-                        num_birth_particles=2**11, num_azimuth_bins=360),
-    warmup_frames=5,
-    network_size=32,
-    scenes_per_shard=1,
-)
-
+from dogm_jax.sim.scene import SimSource
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data") / "tiny"
-    manifest = build_dataset(TINY, root, progress=lambda line: None)
-    return root, manifest
+def built(tiny_dataset):
+    return tiny_dataset
 
 
 def test_windows_follow_the_paper_shape():

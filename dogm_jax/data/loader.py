@@ -122,14 +122,15 @@ class SequenceDataset:
 
     def batches(self, batch_size: int, seed: int = 0, epoch: int = 0, shuffle: bool = True,
                 drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
-                prefetch: int = 2, semantic_source: str = "annotations", target: str = "perceived"):
+                prefetch: int = 2, semantic_source: str = "annotations", target: str = "perceived", skip: int = 0):
         """Iterate over batches of decoded sequences (see `decode`), stacked on a leading axis,
         plus ``index`` ``(B,)``: the sequences' positions in the split.
 
         The order is a permutation drawn from ``(seed, epoch)`` (identity if not ``shuffle``);
         process ``p`` of ``n`` takes positions ``p, p + n, ...`` of it, truncated so that every
         process gets the same number of batches. ``prefetch`` batches are prepared by a
-        background thread.
+        background thread. ``skip`` drops the first batches of the epoch without reading them (a
+        resumed run continues mid-epoch).
         """
         if batch_size < 1 or process_count < 1 or not 0 <= process_index < process_count:
             raise ValueError(f"batches needs batch_size >= 1 and 0 <= process_index < process_count, got "
@@ -138,7 +139,7 @@ class SequenceDataset:
         per_process = len(order) // process_count
         mine = order[process_index::process_count][:per_process]
         stop = (len(mine) // batch_size) * batch_size if drop_remainder else len(mine)
-        chunks = [mine[i : i + batch_size] for i in range(0, stop, batch_size)]
+        chunks = [mine[i : i + batch_size] for i in range(0, stop, batch_size)][skip:]
 
         def make(chunk):
             items = [decode(self.raw(int(i)), semantic_source, target) for i in chunk]

@@ -1,16 +1,26 @@
-"""The paper's sequence shape on the simulated world: 600 x 600 filter grid at 0.1 m, 2^18
+"""The paper's experiment on the simulated world. Data: the paper's sequence shape: 600 x 600 filter grid at 0.1 m, 2^18
 particles, 256 x 256 network grid, 20 s scenes (five 3.5 s windows each) and as many scenes as
-nuScenes has (700 train / 150 val). Hours on a CPU; meant for a GPU machine:
+nuScenes has (700 train / 150 val). Model and training: the paper's. Hours on a CPU; meant for
+a GPU machine:
 
     python -m experiments.make_dataset --config experiments/configs/paper.py
+    python -m experiments.train --config experiments/configs/paper.py --workdir out/train/paper
 """
 
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.filter import FilterParams
+from dogm_jax.models.forecaster import ForecasterConfig
 from dogm_jax.sim.scene import SimConfig
+from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 
 
-def get_config() -> BuildConfig:
+def get_config() -> ExperimentConfig:
+    # The paper's training: Adam 2e-4, batch 6, 85 epochs, lambda_b 1, lambda_k 0.005, pos weight 5.
+    return ExperimentConfig(data=data_config(), model=ForecasterConfig.paper(), train=TrainConfig(),
+                            dataset_dir="out/datasets/paper")
+
+
+def data_config() -> BuildConfig:
     return BuildConfig(
         name="paper",
         sim=SimConfig(duration_s=20.0),

@@ -1,18 +1,29 @@
-"""Quick CPU dataset: 32 simulated scenes of 8 s (2 windows each: 48 train / 16 val sequences),
-the paper's 60 x 60 m window filtered at 0.2 m, a 64 x 64 network grid.
+"""The quick CPU experiment.
 
-Builds in about 3 minutes on a 2-core CPU:
+Data: 32 simulated scenes of 8 s (2 windows each: 48 train / 16 val sequences), the paper's
+60 x 60 m window filtered at 0.2 m, a 64 x 64 network grid; builds in about 3 minutes on a
+2-core CPU. Model: `ForecasterConfig.quick` (~0.5 M parameters). Training: about 10 minutes.
 
     python -m experiments.make_dataset --config experiments/configs/quick.py
+    python -m experiments.train --config experiments/configs/quick.py --workdir out/train/quick
 """
 
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
+from dogm_jax.models.forecaster import ForecasterConfig
 from dogm_jax.sim.scene import SimConfig
+from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 
 
-def get_config() -> BuildConfig:
+def get_config() -> ExperimentConfig:
+    return ExperimentConfig(data=data_config(), model=ForecasterConfig.quick(grid_size=64),
+                            train=TrainConfig(batch_size=6, epochs=60, learning_rate=1e-3, grad_clip=5.0,
+                                              log_every_steps=8, checkpoint_every_steps=200, max_seconds=600.0),
+                            dataset_dir="out/datasets/quick")
+
+
+def data_config() -> BuildConfig:
     return BuildConfig(
         name="quick",
         sim=SimConfig(duration_s=8.0),

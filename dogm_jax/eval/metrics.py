@@ -1,0 +1,95 @@
+"""The paper's occupancy metrics as streaming accumulators (jit-friendly updates).
+
+All counts are **pooled over the dataset** (summed over every cell of every sample, then the
+ratio is taken), per future step; not averaged per sample.
+
+- soft-IoU: ``sum(p * y) / sum(p + y - p * y)`` (p in [0, 1], y binary; 0 where both sums vanish).
+- IoU at a threshold: ``TP / (TP + FP + FN)`` with ``p >= threshold`` as positive.
+- PR-AUC over 100 linearly spaced thresholds in [0, 1]: the area under the precision-recall
+  curve traced by them (trapezoids in recall, with the point (recall 0, precision 1) closing
+  the curve at the high-threshold end).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NUM_THRESHOLDS = 100
+
+
+class OccupancyCounts(NamedTuple):
+    """Pooled counts per step ``(T,)`` and per threshold ``(T, 100)``."""
+
+    soft_intersection: jax.Array
+    soft_union: jax.Array
+    true_positive: jax.Array  # (T, NUM_THRESHOLDS)
+    false_positive: jax.Array
+    positives: jax.Array  # (T,) number of target cells
+
+
+def thresholds() -> np.ndarray:
+    """The 100 thresholds: ``linspace(0, 1, 100)``."""
+    return np.linspace(0.0, 1.0, NUM_THRESHOLDS)
+
+
+def empty_counts(num_steps: int) -> OccupancyCounts:
+    z = jnp.zeros((num_steps,), jnp.float32)
+    zt = jnp.zeros((num_steps, NUM_THRESHOLDS), jnp.float32)
+    return OccupancyCounts(z, z, zt, zt, z)
+
+
+@jax.jit
+def update_counts(counts: OccupancyCounts, probabilities, targets) -> OccupancyCounts:
+    """Add a batch. probabilities, targets: ``(B, T, H, W[, 1])``; targets binary."""
+    p = probabilities.reshape(probabilities.shape[:2] + (-1,)).astype(jnp.float32)
+    y = targets.reshape(targets.shape[:2] + (-1,)).astype(jnp.float32)
+    inter = jnp.sum(p * y, axis=(0, 2))
+    union = jnp.sum(p + y - p * y, axis=(0, 2))
+    th = jnp.asarray(thresholds(), jnp.float32)
+    # Histogram of the probabilities of positive and negative cells over threshold bins; the
+    # counts at or above each threshold are then suffix sums (no (cells x thresholds) array).
+    bins = jnp.clip(jnp.searchsorted(th, p, side="right") - 1, 0, NUM_THRESHOLDS - 1)  # p >= th[bin]
+    steps = jnp.broadcast_to(jnp.arange(p.shape[1])[None, :, None], p.shape)
+    flat = (steps * NUM_THRESHOLDS + bins).reshape(-1)
+    hist_pos = jnp.zeros((p.shape[1] * NUM_THRESHOLDS,), jnp.float32).at[flat].add(y.reshape(-1))
+    hist_neg = jnp.zeros((p.shape[1] * NUM_THRESHOLDS,), jnp.float32).at[flat].add(1.0 - y.reshape(-1))
+    suffix = lambda h: jnp.cumsum(h.reshape(p.shape[1], NUM_THRESHOLDS)[:, ::-1], axis=1)[:, ::-1]
+    return OccupancyCounts(
+        counts.soft_intersection + inter,
+        counts.soft_union + union,
+        counts.true_positive + suffix(hist_pos),
+        counts.false_positive + suffix(hist_neg),
+        counts.positives + jnp.sum(y, axis=(0, 2)),
+    )
+
+
+def soft_iou(counts: OccupancyCounts) -> np.ndarray:
+    """``(T,)`` pooled soft-IoU."""
+    inter, union = np.asarray(counts.soft_intersection), np.asarray(counts.soft_union)
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def iou_at(counts: OccupancyCounts, threshold: float = 0.5) -> np.ndarray:
+    """``(T,)`` pooled IoU with ``p >= threshold`` (the nearest of the 100 thresholds)."""
+    k = int(np.argmin(np.abs(thresholds() - threshold)))
+    tp = np.asarray(counts.true_positive)[:, k]
+    fp = np.asarray(counts.false_positive)[:, k]
+    fn = np.asarray(counts.positives) - tp
+    denominator = tp + fp + fn
+    return np.where(denominator > 0, tp / np.maximum(denominator, 1e-12), 0.0)
+
+
+def pr_auc(counts: OccupancyCounts) -> np.ndarray:
+    """``(T,)`` area under the precision-recall curve over the 100 thresholds."""
+    tp, fp = np.asarray(counts.true_positive, np.float64), np.asarray(counts.false_positive, np.float64)
+    positives = np.asarray(counts.positives, np.float64)[:, None]
+    recall = np.where(positives > 0, tp / np.maximum(positives, 1e-12), 0.0)
+    precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1e-12), 1.0)
+    # Thresholds rise along axis 1, so recall falls; close the curve at recall 0, precision 1.
+    recall = np.concatenate([recall, np.zeros_like(recall[:, :1])], axis=1)
+    precision = np.concatenate([precision, np.ones_like(precision[:, :1])], axis=1)
+    return np.sum((recall[:, :-1] - recall[:, 1:]) * 0.5 * (precision[:, :-1] + precision[:, 1:]), axis=1)

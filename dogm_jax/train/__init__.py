@@ -1,0 +1,1 @@
+"""Training: losses, the pure data-parallel step, checkpoints and the trainer."""

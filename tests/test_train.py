@@ -1,0 +1,247 @@
+"""The forecaster and its training: block shapes, the loss by hand, overfitting, data-parallel
+equivalence, exact resumption, determinism, signals and non-finite losses."""
+
+import dataclasses
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from conftest import TINY
+from dogm_jax.models import layers
+from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
+from dogm_jax.train import losses, step as steps
+from dogm_jax.train.checkpoint import Checkpointer
+from dogm_jax.train.loop import ExperimentConfig, NonFiniteLossError, TrainConfig, train
+
+TINY_MODEL = ForecasterConfig.quick(grid_size=32, encoder_widths=(8, 16), lstm_channels=16, num_lstm=2, latent_dim=8,
+                                    gru_layers=1, bottlenecks_per_gru=1, distribution_downsample=1)
+
+
+def random_batch(rng, batch=2, size=32, density=0.1):
+    return {
+        "x": rng.uniform(size=(batch, 10, size, size, 4)).astype(np.float32),
+        "map": rng.uniform(size=(batch, size, size, 3)).astype(np.float32),
+        "y": (rng.uniform(size=(batch, 6, size, size, 1)) < density).astype(np.float32),
+        "index": np.arange(batch, dtype=np.int64),
+    }
+
+
+def test_block_shapes():
+    rngs = nnx.Rngs(0)
+    x = jnp.ones((2, 32, 32, 4))
+    features = layers.Encoder(4, (8, 16), (2, 2), rngs=rngs)(x)
+    assert features.shape == (2, 8, 8, 16)
+    assert layers.Decoder(16, (16, 8), (2, 2), rngs=rngs)(features).shape == (2, 32, 32, 1)
+    cell = layers.ConvLSTMCell(16, 12, rngs=rngs)
+    h, (h2, c) = cell(features, cell.initial_state(features[..., :12]))
+    assert h.shape == c.shape == (2, 8, 8, 12) and jnp.array_equal(h, h2)
+    assert layers.SpatialGRU(5, 12, rngs=rngs)(jnp.ones((2, 8, 8, 5)), h).shape == (2, 8, 8, 12)
+    assert layers.Bottleneck(12, 6, downsample=True, rngs=rngs)(h).shape == (2, 4, 4, 6)
+    assert layers.Bottleneck(12, rngs=rngs)(h).shape == (2, 8, 8, 12)
+    mu, log_sigma = layers.DistributionModule(12, 8, num_downsample=2, rngs=rngs)(h)
+    assert mu.shape == log_sigma.shape == (2, 8) and float(jnp.abs(log_sigma).max()) <= 5.0
+    model = Forecaster(TINY_MODEL, rngs=rngs)
+    batch = random_batch(np.random.default_rng(0))
+    out = model(batch["x"], batch["map"], batch["y"], mode="train", noise=jnp.zeros((2, 8)))
+    assert out["logits"].shape == (2, 6, 32, 32, 1)
+    assert out["future_mu"].shape == out["present_mu"].shape == (2, 8)
+    # The ablation switches change the inputs the model reads.
+    no_map = Forecaster(dataclasses.replace(TINY_MODEL, use_map=False, use_semantics=False), rngs=nnx.Rngs(0))
+    assert not hasattr(no_map, "map_encoder") and no_map.encoder.layers[0].conv.in_features == 3
+    assert no_map(batch["x"], batch["map"], mode="mean")["logits"].shape == (2, 6, 32, 32, 1)
+    with pytest.raises(ValueError, match="divisible"):
+        ForecasterConfig.quick(grid_size=30)
+
+
+def test_sampled_futures_differ_and_the_mean_is_deterministic():
+    model = Forecaster(TINY_MODEL, rngs=nnx.Rngs(1))
+    batch = random_batch(np.random.default_rng(1))
+    a = model(batch["x"], batch["map"], mode="mean")["logits"]
+    b = model(batch["x"], batch["map"], mode="mean")["logits"]
+    assert jnp.array_equal(a, b)
+    from dogm_jax.models.forecaster import sample_futures
+
+    futures = sample_futures(model, batch["x"], batch["map"], jax.random.key(0), 3)
+    assert futures.shape == (3, 2, 6, 32, 32, 1)
+    assert float(jnp.abs(futures[0] - futures[1]).max()) > 0
+
+
+def test_loss_matches_a_hand_computation_and_kl_is_non_negative():
+    logits = np.array([[2.0, -1.0], [0.5, -3.0]], np.float32)
+    targets = np.array([[1.0, 0.0], [0.0, 1.0]], np.float32)
+    sig = 1 / (1 + np.exp(-logits))
+    by_hand = -np.mean(5.0 * targets * np.log(sig) + (1 - targets) * np.log(1 - sig))
+    assert float(losses.weighted_bce(jnp.asarray(logits), jnp.asarray(targets), 5.0)) == pytest.approx(by_hand, rel=1e-5)
+    mu_f, ls_f, mu_p, ls_p = (np.array([[0.3, -0.2]]), np.array([[0.1, -0.5]]), np.array([[0.0, 0.4]]), np.array([[0.2, 0.0]]))
+    kl_hand = np.sum(ls_p - ls_f - 0.5 + (np.exp(2 * ls_f) + (mu_f - mu_p) ** 2) / (2 * np.exp(2 * ls_p)))
+    assert float(losses.gaussian_kl(mu_f, ls_f, mu_p, ls_p)) == pytest.approx(kl_hand, rel=1e-5)
+    outputs = {"logits": jnp.asarray(logits), "future_mu": mu_f, "future_log_sigma": ls_f, "present_mu": mu_p, "present_log_sigma": ls_p}
+    total, parts = losses.forecast_loss(outputs, targets, pos_weight=5.0, lambda_bce=1.0, lambda_kl=0.005)
+    assert float(total) == pytest.approx(by_hand + 0.005 * kl_hand, rel=1e-5)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b, c, d = (rng.normal(size=(4, 8)) for _ in range(4))
+        assert float(losses.gaussian_kl(a, b, c, d)) >= 0
+    assert float(losses.gaussian_kl(a, b, a, b)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_gradients_are_finite_and_a_tiny_batch_is_overfit():
+    tx = optax.adam(3e-3)
+    graphdef, state = steps.create_state(TINY_MODEL, tx, seed=0)
+    batch = random_batch(np.random.default_rng(2), batch=2, density=0.05)
+    grads = jax.grad(lambda p: steps._loss(p, graphdef, batch, jnp.zeros((2, 8)), steps.LossConfig(), "train")[0])(state.params)
+    leaves = jax.tree.leaves(grads)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves) and any(float(jnp.abs(g).max()) > 0 for g in leaves)
+    step = steps.jit_train_step(graphdef, tx, TINY_MODEL.latent_dim)
+    first = None
+    for _ in range(150):
+        state, metrics = step(state, batch)
+        first = float(metrics["loss"]) if first is None else first
+    last = float(metrics["loss"])
+    print(f"overfit: loss {first:.4f} -> {last:.4f}")
+    assert last < first / 5
+
+
+def test_same_seed_same_model_and_step():
+    tx = optax.adam(1e-3)
+    batch = random_batch(np.random.default_rng(3))
+    results = []
+    for seed in (0, 0, 1):
+        graphdef, state = steps.create_state(TINY_MODEL, tx, seed=seed)
+        state, metrics = steps.jit_train_step(graphdef, tx, TINY_MODEL.latent_dim)(state, batch)
+        results.append((jax.tree.leaves(state.params), float(metrics["loss"])))
+    assert results[0][1] == results[1][1]
+    assert all(jnp.array_equal(a, b) for a, b in zip(results[0][0], results[1][0]))
+    assert not all(jnp.array_equal(a, b) for a, b in zip(results[0][0], results[2][0]))
+
+
+DATA_PARALLEL_SCRIPT = textwrap.dedent("""
+    import os
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax, jax.numpy as jnp, numpy as np, optax
+    from dogm_jax.models.forecaster import ForecasterConfig
+    from dogm_jax.train import step as S
+    cfg = ForecasterConfig.quick(grid_size=32, encoder_widths=(8, 16), lstm_channels=16, num_lstm=2, latent_dim=8,
+                                 gru_layers=1, bottlenecks_per_gru=1, distribution_downsample=1)
+    # SGD: Adam's first step is lr * sign(g) on parameters whose gradient is ~0, so float noise in
+    # a near-zero gradient would flip a parameter by lr; SGD shows the gradients themselves agree.
+    tx = optax.sgd(0.1)
+    graphdef, state = S.create_state(cfg, tx, 0)
+    rng = np.random.default_rng(0)
+    B = 4
+    batch = {"x": rng.uniform(size=(B, 10, 32, 32, 4)).astype(np.float32),
+             "map": rng.uniform(size=(B, 32, 32, 3)).astype(np.float32),
+             "y": (rng.uniform(size=(B, 6, 32, 32, 1)) > 0.9).astype(np.float32),
+             "index": np.arange(B, dtype=np.int64) + 10}
+    assert jax.device_count() == 2
+    single, m1 = S.jit_train_step(graphdef, tx, cfg.latent_dim)(jax.tree.map(jnp.copy, state), batch)
+    replicated = jax.tree.map(lambda a: jnp.stack([a, a]), state)
+    split = jax.tree.map(lambda a: a.reshape((2, B // 2) + a.shape[1:]), batch)
+    pmapped, m2 = S.pmap_train_step(graphdef, tx, cfg.latent_dim)(replicated, split)
+    mesh = S.data_mesh()
+    sharded, m3 = S.sharded_train_step(graphdef, tx, cfg.latent_dim, mesh)(S.replicate(jax.tree.map(jnp.copy, state), mesh),
+                                                                          S.shard_batch(batch, mesh))
+    a = jax.tree.leaves(single.params)
+    b = [x[0] for x in jax.tree.leaves(pmapped.params)]
+    c = jax.tree.leaves(sharded.params)
+    print("MAXDIFF", max(float(jnp.abs(x - y).max()) for x, y in zip(a, b)), max(float(jnp.abs(x - y).max()) for x, y in zip(a, c)))
+    print("LOSS", float(m1["loss"]), float(m2["loss"][0]), float(m3["loss"]))
+""")
+
+
+def test_pmap_sharded_jit_and_single_device_give_the_same_parameters():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    result = subprocess.run([sys.executable, "-c", DATA_PARALLEL_SCRIPT], capture_output=True, text=True, env=env,
+                            cwd=pathlib.Path(__file__).parent.parent, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    line = next(l for l in result.stdout.splitlines() if l.startswith("MAXDIFF"))
+    pmap_diff, sharded_diff = (float(v) for v in line.split()[1:])
+    losses_line = next(l for l in result.stdout.splitlines() if l.startswith("LOSS")).split()[1:]
+    print(line, losses_line)
+    assert pmap_diff < 1e-5 and sharded_diff < 1e-5
+    assert max(float(v) for v in losses_line) - min(float(v) for v in losses_line) < 1e-5
+
+
+def experiment(dataset_root, **train_changes):
+    train_config = TrainConfig(batch_size=2, epochs=8, learning_rate=1e-3, log_every_steps=1, checkpoint_every_steps=100,
+                               **train_changes)
+    return ExperimentConfig(data=TINY, model=TINY_MODEL, train=train_config, dataset_dir=str(dataset_root))
+
+
+def final_params(workdir, config):
+    tx = optax.adam(1.0)  # only the structure matters for restoring
+    _, state = steps.create_state(config.model, tx, config.train.seed)
+    abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state)
+    checkpointer = Checkpointer(workdir)
+    try:
+        restored, record = checkpointer.restore(abstract)
+    finally:
+        checkpointer.close()
+    return restored, record
+
+
+def logged_losses(workdir):
+    lines = (pathlib.Path(workdir) / "metrics.jsonl").read_text().splitlines()
+    return {r["step"]: r["loss"] for r in map(json.loads, lines) if "loss" in r}
+
+
+def test_stop_restore_continue_equals_training_straight(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    straight = experiment(root, max_steps=6)
+    result = train(straight, tmp_path / "straight", log=lambda line: None)
+    assert result["step"] == 6
+    part = tmp_path / "parts"
+    assert train(experiment(root, max_steps=3), part, log=lambda line: None)["step"] == 3  # stopped
+    assert train(experiment(root, max_steps=6), part, log=lambda line: None)["step"] == 6  # resumed
+    a, record_a = final_params(tmp_path / "straight", straight)
+    b, record_b = final_params(part, straight)
+    assert int(a.step) == int(b.step) == 6 and record_a["epoch"] == record_b["epoch"]
+    assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert logged_losses(tmp_path / "straight") == logged_losses(part)
+
+
+def test_sigint_saves_a_checkpoint_and_stops(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    config = experiment(root)
+
+    def log(line):
+        if " step 2 loss" in line:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    result = train(config, tmp_path / "run", log=log)
+    assert result["status"] == "stopped by SIGINT" and result["step"] == 2
+    state, record = final_params(tmp_path / "run", config)
+    # One step per epoch here: step 2 is epoch index 1, batch 0; the record points past it.
+    assert int(state.step) == 2 and record["epoch"] == 1 and record["batch"] == 1
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_path, monkeypatch):
+    root, _ = tiny_dataset
+    config = experiment(root, max_steps=2)
+    train(config, tmp_path / "run", log=lambda line: None)
+    from dogm_jax.data.loader import SequenceDataset
+
+    original = SequenceDataset.batches
+
+    def poisoned(self, *args, **kwargs):
+        for batch in original(self, *args, **kwargs):
+            batch["x"][:] = np.nan
+            yield batch
+
+    monkeypatch.setattr(SequenceDataset, "batches", poisoned)
+    with pytest.raises(NonFiniteLossError, match="non-finite loss"):
+        train(experiment(root, max_steps=4), tmp_path / "run", log=lambda line: None)
+    state, _ = final_params(tmp_path / "run", config)
+    assert int(state.step) == 2
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
