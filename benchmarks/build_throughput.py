@@ -20,7 +20,6 @@ import tempfile
 import time
 
 import jax
-import numpy as np
 
 from dogm_jax.data import build
 from benchmarks.sim_throughput import compile_buckets

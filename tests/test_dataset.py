@@ -10,7 +10,6 @@ import pytest
 
 from conftest import TINY
 
-from dogm_jax import geometry
 from dogm_jax.data import raster
 from dogm_jax.data.build import FIELDS, box_perceived, build_dataset, window_starts
 from dogm_jax.data.frames import boxes_to_frame, world_to_frame

@@ -2,7 +2,6 @@
 determinism by seed, and the filter's verdict on a simulated street."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from matplotlib.path import Path

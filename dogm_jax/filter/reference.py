@@ -118,7 +118,6 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     unknown = np.clip(1 - free - static - dynamic, 0, 1)
 
     # --- update ---
-    m_unknown = np.clip(1 - m_occ - m_free, 0, 1)
     gamma = f32(params.appearance_dynamic_fraction)
     kappa = f32(params.unknown_birth_prior_mass)
     beta = (dynamic + f32(params.unknown_birth_dynamic_fraction) * kappa) / (static + dynamic + kappa)

@@ -20,7 +20,6 @@ import signal
 import time
 
 import jax
-import numpy as np
 
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.data.loader import SequenceDataset
