@@ -6,8 +6,9 @@ ratio is taken), per future step; not averaged per sample.
 - soft-IoU: ``sum(p * y) / sum(p + y - p * y)`` (p in [0, 1], y binary; 0 where both sums vanish).
 - IoU at a threshold: ``TP / (TP + FP + FN)`` with ``p >= threshold`` as positive.
 - PR-AUC over 100 linearly spaced thresholds in [0, 1]: the area under the precision-recall
-  curve traced by them (trapezoids in recall, with the point (recall 0, precision 1) closing
-  the curve at the high-threshold end).
+  curve traced by them, step-wise (average precision): ``sum_k (R_k - R_{k+1}) * P_k`` with
+  thresholds rising in k and ``R_100 = 0``. (Trapezoids closed at (recall 0, precision 1) would
+  give a constant predictor ``(1 + base rate) / 2`` instead of the base rate.)
 """
 
 from __future__ import annotations
@@ -89,7 +90,6 @@ def pr_auc(counts: OccupancyCounts) -> np.ndarray:
     positives = np.asarray(counts.positives, np.float64)[:, None]
     recall = np.where(positives > 0, tp / np.maximum(positives, 1e-12), 0.0)
     precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1e-12), 1.0)
-    # Thresholds rise along axis 1, so recall falls; close the curve at recall 0, precision 1.
-    recall = np.concatenate([recall, np.zeros_like(recall[:, :1])], axis=1)
-    precision = np.concatenate([precision, np.ones_like(precision[:, :1])], axis=1)
-    return np.sum((recall[:, :-1] - recall[:, 1:]) * 0.5 * (precision[:, :-1] + precision[:, 1:]), axis=1)
+    # Thresholds rise along axis 1, so recall falls to 0 beyond the last one.
+    recall_next = np.concatenate([recall[:, 1:], np.zeros_like(recall[:, :1])], axis=1)
+    return np.sum((recall - recall_next) * precision, axis=1)
