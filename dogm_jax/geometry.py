@@ -18,18 +18,22 @@ import jax.numpy as jnp
 from dogm_jax.grid import GridSpec
 
 
-def se2_to_se3(pose2, z=0.0):
-    """``(3,)`` SE(2) pose ``(x, y, yaw)`` at height ``z`` -> ``(4, 4)`` transform (rotation about z)."""
+def se2_to_se3(pose2, z=0.0, xp=jnp):
+    """``(3,)`` SE(2) pose ``(x, y, yaw)`` at height ``z`` -> ``(4, 4)`` transform (rotation about z).
+
+    ``xp=numpy`` computes in NumPy (float64, for host-side poses).
+    """
+    pose2 = xp.asarray(pose2)
     x, y, yaw = pose2[0], pose2[1], pose2[2]
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
-    z = jnp.asarray(z, dtype=c.dtype)
-    return jnp.stack(
+    c, s = xp.cos(yaw), xp.sin(yaw)
+    zero, one = xp.zeros_like(c), xp.ones_like(c)
+    z = xp.asarray(z, dtype=c.dtype)
+    return xp.stack(
         [
-            jnp.stack([c, -s, zero, x]),
-            jnp.stack([s, c, zero, y]),
-            jnp.stack([zero, zero, one, z]),
-            jnp.stack([zero, zero, zero, one]),
+            xp.stack([c, -s, zero, x]),
+            xp.stack([s, c, zero, y]),
+            xp.stack([zero, zero, one, z]),
+            xp.stack([zero, zero, zero, one]),
         ]
     )
 

@@ -11,13 +11,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dogm_jax import geometry  # noqa: E402
+from dogm_jax.data.frames import boxes_to_frame, points_to_frame, world_to_frame  # noqa: E402
 from dogm_jax.filter import dogm_image  # noqa: E402
 from dogm_jax.grid import GridSpec  # noqa: E402
 
 
 def plot_boxes(ax, boxes, color="white", linewidth=0.6):
     """Outline boxes ``(K, >=5)`` (grid frame) on an axis drawn with `GridSpec.extent_imshow`."""
-    for corners in np.asarray(geometry.box_corners(np.asarray(boxes)[:, :5])):
+    for corners in geometry.box_corners(np.asarray(boxes, np.float64), xp=np):
         ring = np.vstack([corners, corners[:1]])
         ax.plot(-ring[:, 1], ring[:, 0], color=color, linewidth=linewidth)
 
@@ -70,8 +71,7 @@ _CLASS_COLORS = {
 
 def _to_ego_view(world_to_ego, xy):
     """World ``(..., 2)`` -> plot coordinates ``(right, ahead)`` in the ego frame."""
-    xy = np.asarray(xy, np.float64)
-    local = xy @ world_to_ego[:2, :2].T + world_to_ego[:2, 3]
+    local = points_to_frame(world_to_ego, xy)
     return np.stack([-local[..., 1], local[..., 0]], -1)
 
 
@@ -83,7 +83,7 @@ def draw_frame(ax, frame, vector_map, view_pose=None):
     and the ego. Axes: right (m) and ahead (m) of ``view_pose`` (4 x 4 view -> world; default the
     frame's ego pose), i.e. the layout of `GridSpec.extent_imshow`. Returns the points' scatter.
     """
-    world_to_view = np.linalg.inv(frame.ego_pose if view_pose is None else view_pose)
+    world_to_view = world_to_frame(frame.ego_pose if view_pose is None else view_pose)
     view = functools.partial(_to_ego_view, world_to_view)
     for polygon in vector_map.drivable_area:
         ax.fill(*view(polygon).T, color="0.88", linewidth=0)
@@ -139,10 +139,7 @@ def save_frame_and_dogm(path, frame, vector_map, grid_pose, grid: GridSpec, stat
     axes[0].set_title(f"simulated sweep, t = {frame.timestamp_s:.1f} s")
     extent = grid.extent_imshow()
     axes[1].imshow(np.clip(np.asarray(dogm_image(state)), 0, 1), extent=extent)
-    to_grid = np.linalg.inv(grid_pose)
-    for box in frame.vehicles.box:
-        ring = _to_ego_view(to_grid, geometry.box_corners(box, xp=np))
-        axes[1].plot(*np.vstack([ring, ring[:1]]).T, color="white", linewidth=0.6)
+    plot_boxes(axes[1], boxes_to_frame(world_to_frame(grid_pose), frame.vehicles.box))
     axes[1].set_title("DOGM [R unknown, G dynamic, B static], boxes white")
     axes[1].set_xlabel("right (m)")
     axes[1].set_ylabel("ahead (m)")

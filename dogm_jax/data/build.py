@@ -115,7 +115,7 @@ class BuildConfig:
     semantic_rule: str = "static_or_dynamic"
     occupied_threshold: float = 0.3
     detector: DetectorConfig = DetectorConfig()
-    other_categories: tuple[str, ...] = tuple(c for c in OBJECT_CLASSES)
+    other_categories: tuple[str, ...] = OBJECT_CLASSES
     max_vehicles: int = 128
     scenes_per_shard: int = 4
     filter_batch: int = 0
@@ -140,9 +140,9 @@ class BuildConfig:
         if unknown:
             raise ValueError(f"BuildConfig.other_categories has unknown classes {sorted(unknown)}; use {OBJECT_CLASSES}")
         self.network_grid  # validates the network size against the grid
-        if self.window_frames > round(self.sim.duration_s / self.sim.frame_interval_s) + 1:
+        if self.window_frames > self.sim.num_frames:
             raise ValueError(f"BuildConfig: a window needs {self.window_frames} frames but sim scenes have "
-                             f"{round(self.sim.duration_s / self.sim.frame_interval_s) + 1}; lengthen sim.duration_s")
+                             f"{self.sim.num_frames}; lengthen sim.duration_s")
 
     @property
     def window_frames(self) -> int:
@@ -367,7 +367,8 @@ def split_scenes(config: BuildConfig, source: SceneSource) -> dict[str, list[str
             "val": names[config.num_train_scenes : config.num_train_scenes + config.num_val_scenes]}
 
 
-def _sha256(path: pathlib.Path) -> str:
+def file_sha256(path: pathlib.Path) -> str:
+    """SHA-256 hex digest of a file (read in 1 MiB blocks)."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -399,7 +400,7 @@ def write_shard(directory: pathlib.Path, samples: list[dict], meta: dict) -> dic
     for field, (dtype, _) in FIELDS.items():
         array = np.stack([s[field] for s in samples]).astype(dtype)
         np.save(tmp / f"{field}.npy", array)
-        files[f"{field}.npy"] = {"sha256": _sha256(tmp / f"{field}.npy"), "bytes": (tmp / f"{field}.npy").stat().st_size,
+        files[f"{field}.npy"] = {"sha256": file_sha256(tmp / f"{field}.npy"), "bytes": (tmp / f"{field}.npy").stat().st_size,
                                  "shape": list(array.shape)}
     meta = {**meta, "files": files}
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))

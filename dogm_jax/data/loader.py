@@ -15,7 +15,6 @@ disjoint, equally long slice of the same epoch permutation.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pathlib
 import queue
@@ -24,7 +23,7 @@ import threading
 import numpy as np
 
 from dogm_jax.data import raster
-from dogm_jax.data.build import FIELDS, SCHEMA_VERSION, SEMANTIC_SOURCES
+from dogm_jax.data.build import FIELDS, SCHEMA_VERSION, SEMANTIC_SOURCES, file_sha256
 from dogm_jax.grid import GridSpec
 
 TARGETS = ("perceived", "all")
@@ -97,8 +96,7 @@ class SequenceDataset:
                 raise DatasetError(f"{path} has {path.stat().st_size} bytes, the manifest says {expected['bytes']} "
                                    f"(truncated or replaced); {_rebuild_hint(self.root)}")
             if self.verify:
-                digest = hashlib.sha256(path.read_bytes()).hexdigest()
-                if digest != expected["sha256"]:
+                if file_sha256(path) != expected["sha256"]:
                     raise DatasetError(f"{path} is corrupt (SHA-256 differs from the manifest); {_rebuild_hint(self.root)}")
             try:
                 arrays[field] = np.load(path, mmap_mode="r")

@@ -14,6 +14,7 @@ import numpy as np
 from matplotlib.path import Path
 
 from dogm_jax import geometry
+from dogm_jax.data.frames import points_to_frame
 from dogm_jax.data.source import VectorMap
 from dogm_jax.grid import GridSpec
 
@@ -93,8 +94,6 @@ def map_raster(grid: GridSpec, vector_map: VectorMap, world_to_grid, line_width_
     Args:
       world_to_grid: ``(4, 4)`` world -> grid frame transform.
     """
-    from dogm_jax.data.frames import points_to_frame  # frames imports source only; no cycle
-
     raster = np.zeros(grid.shape + (3,), np.float32)
     raster[..., 0] = polygons_mask(grid, [points_to_frame(world_to_grid, p) for p in vector_map.drivable_area])
     lines = [points_to_frame(world_to_grid, line) for line in (*vector_map.lane_dividers, *vector_map.road_edges)]

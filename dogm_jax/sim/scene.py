@@ -52,6 +52,11 @@ class SimConfig:
     clutter_range: tuple[float, float] = (0.5, 1.5)
     lidar: LidarSpec = LidarSpec()
 
+    @property
+    def num_frames(self) -> int:
+        """Frames per scene (both ends included)."""
+        return int(round(self.duration_s / self.frame_interval_s)) + 1
+
     def __post_init__(self):
         unknown = set(self.scene_types) - set(SCENE_TYPES)
         if not self.scene_types or unknown:
@@ -92,15 +97,6 @@ def draw_recipe(config: SimConfig, seed: int, attempt: int = 0) -> SceneRecipe:
         building_probability=rng.uniform(0.6, 0.95),
     )
     return SceneRecipe(seed, traffic, world, attempt + 1)
-
-
-def _se2(x, y, yaw, z) -> np.ndarray:
-    """``(4, 4)`` transform: rotation by ``yaw`` about z, translation ``(x, y, z)``."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    pose = np.eye(4)
-    pose[:2, :2] = [[c, -s], [s, c]]
-    pose[:3, 3] = [x, y, z]
-    return pose
 
 
 def _box_footprints(boxes, num_vertices: int) -> np.ndarray:
@@ -169,7 +165,7 @@ class SimScene:
         ego_box = self.traffic.ego_box[index]
         polygons = np.concatenate([_box_footprints(vehicles.box, objects.footprint.shape[1]), objects.footprint])
         heights = np.concatenate([vehicles.box[:, 5], objects.height])
-        sensor_pose = _se2(ego_box[0], ego_box[1], ego_box[2], SENSOR_HEIGHT_M)
+        sensor_pose = geometry.se2_to_se3(ego_box[:3], SENSOR_HEIGHT_M, xp=np)
         key = jax.random.fold_in(jax.random.key(self.seed), index)
         points, mask = cast_scan(self.lidar, np.array([ego_box[0], ego_box[1], SENSOR_HEIGHT_M, ego_box[2]]),
                                  polygons, heights, np.ones(len(heights), bool), key)
@@ -178,7 +174,7 @@ class SimScene:
             points=np.asarray(points),
             mask=np.asarray(mask),
             sensor_pose=sensor_pose,
-            ego_pose=_se2(ego_box[0], ego_box[1], ego_box[2], 0.0),
+            ego_pose=geometry.se2_to_se3(ego_box[:3], 0.0, xp=np),
             ego_box=ego_box.copy(),
             vehicles=vehicles,
             objects=objects,

@@ -175,6 +175,12 @@ def _mirror_xy(xy):
     return np.stack([xy[..., 0], -xy[..., 1]], -1)
 
 
+def _mirror_pose(position, heading) -> list[float]:
+    """highway-env ``(position, heading)`` -> world ``[x, y, yaw]`` (mirrored; yaw in (-pi, pi])."""
+    x, y = _mirror_xy(position)
+    return [float(x), float(y), float(np.angle(np.exp(-1j * heading)))]
+
+
 def _sample_lane(lane, step_m: float = 1.0) -> LaneGeometry:
     length = float(min(lane.length, 20000.0))
     s = np.linspace(0.0, length, max(2, int(np.ceil(length / step_m)) + 1))
@@ -185,19 +191,24 @@ def _sample_lane(lane, step_m: float = 1.0) -> LaneGeometry:
     return LaneGeometry(_mirror_xy(center), -heading, width, _mirror_xy(borders), tuple(int(t) for t in lane.line_types))
 
 
-def _clip_lane(lane: LaneGeometry, lo, hi) -> list[LaneGeometry]:
-    """The runs of a lane's samples inside the box [lo, hi] (each with >= 2 samples)."""
-    inside = np.all((lane.center >= lo) & (lane.center <= hi), axis=-1)
+def true_runs(flags, min_length: int = 2) -> list[slice]:
+    """Slices of the runs of consecutive True entries of ``flags`` ``(L,)`` (at least ``min_length`` long)."""
     runs, start = [], None
-    for i, flag in enumerate(np.append(inside, False)):
+    for i, flag in enumerate(np.append(np.asarray(flags, bool), False)):
         if flag and start is None:
             start = i
         elif not flag and start is not None:
-            if i - start >= 2:
-                sl = slice(start, i)
-                runs.append(LaneGeometry(lane.center[sl], lane.heading[sl], lane.width[sl], lane.borders[:, sl], lane.border_types))
+            if i - start >= min_length:
+                runs.append(slice(start, i))
             start = None
     return runs
+
+
+def _clip_lane(lane: LaneGeometry, lo, hi) -> list[LaneGeometry]:
+    """The runs of a lane's samples inside the box [lo, hi] (each with >= 2 samples)."""
+    inside = np.all((lane.center >= lo) & (lane.center <= hi), axis=-1)
+    return [LaneGeometry(lane.center[run], lane.heading[run], lane.width[run], lane.borders[:, run], lane.border_types)
+            for run in true_runs(inside)]
 
 
 def _receding(vehicle, ego, radius_m: float) -> bool:
@@ -246,7 +257,7 @@ def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0, cull_
 
     ego_dims = (4.6, 1.9, 1.7)
     ego.LENGTH, ego.WIDTH = ego_dims[0], ego_dims[1]
-    steps: list[list[tuple[int, np.ndarray, float]]] = []
+    steps: list[list[tuple[int, list[float], float]]] = []  # per frame: (track, world pose, speed)
     ego_boxes, ego_speeds = [], []
     dt = config.frame_interval_s / config.substeps
     ego_crashed = False
@@ -256,7 +267,7 @@ def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0, cull_
                 road.act()
                 road.step(dt)
             # The intersection keeps its traffic flowing with spawns and removals at the exits.
-            if hasattr(env, "_spawn_vehicle") and config.scene_type == "intersection":
+            if config.scene_type == "intersection":
                 env._clear_vehicles()
                 # Its spawn probability is per second; spawns are tried once per frame here.
                 env._spawn_vehicle(spawn_probability=SCENE_TYPES["intersection"][1]["spawn_probability"] * config.frame_interval_s)
@@ -269,9 +280,9 @@ def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0, cull_
             if vehicle is ego:
                 continue
             register(vehicle)
-            rows.append((ids[id(vehicle)], np.array(vehicle.position, np.float64), float(vehicle.heading), float(vehicle.speed)))
+            rows.append((ids[id(vehicle)], _mirror_pose(vehicle.position, vehicle.heading), float(vehicle.speed)))
         steps.append(rows)
-        ego_boxes.append([ego.position[0], -ego.position[1], -ego.heading, *ego_dims])
+        ego_boxes.append([*_mirror_pose(ego.position, ego.heading), *ego_dims])
         ego_speeds.append(float(ego.speed))
 
     num_frames, num_tracks = config.num_frames, len(sizes)
@@ -279,13 +290,11 @@ def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0, cull_
     box = np.zeros((num_frames, num_tracks, 6))
     speed = np.zeros((num_frames, num_tracks))
     for t, rows in enumerate(steps):
-        for n, position, heading, v in rows:
+        for n, pose, v in rows:
             present[t, n] = True
-            box[t, n] = [position[0], -position[1], -heading, sizes[n][1], sizes[n][2], sizes[n][3]]
+            box[t, n] = [*pose, *sizes[n][1:]]
             speed[t, n] = abs(v)
     ego_box = np.asarray(ego_boxes, np.float64)
-    ego_box[:, 2] = np.angle(np.exp(1j * ego_box[:, 2]))
-    box[..., 2] = np.where(present, np.angle(np.exp(1j * box[..., 2])), 0.0)
 
     lo = ego_box[:, :2].min(0) - region_margin_m
     hi = ego_box[:, :2].max(0) + region_margin_m

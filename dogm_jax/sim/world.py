@@ -32,7 +32,7 @@ from dogm_jax import geometry
 from dogm_jax.data.raster import polygon_cells
 from dogm_jax.data.source import VectorMap
 from dogm_jax.grid import GridSpec
-from dogm_jax.sim.traffic import LaneGeometry
+from dogm_jax.sim.traffic import LaneGeometry, true_runs
 
 _MAX_VERTICES = 8
 
@@ -92,8 +92,8 @@ class Pedestrians:
         boxes = np.zeros((len(self.path), 6))
         for q, (p, s0, v) in enumerate(zip(self.path, self.start, self.speed)):
             line = self.paths[p]
-            seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
-            arc = np.concatenate([[0.0], np.cumsum(seg)])
+            arc = _arc_length(line)
+            seg = np.diff(arc)
             total = arc[-1]
             # Walk to the end, turn, walk back: a triangle wave in arc length. On the first half
             # of the period the arc length is the phase itself, on the second it runs back.
@@ -154,17 +154,9 @@ def _octagon(cx, cy, radius) -> np.ndarray:
     return np.stack([cx + radius * np.cos(angle), cy + radius * np.sin(angle)], -1)
 
 
-def _runs(flags) -> list[slice]:
-    """Slices of consecutive True entries (length >= 2)."""
-    runs, start = [], None
-    for i, flag in enumerate(np.append(np.asarray(flags, bool), False)):
-        if flag and start is None:
-            start = i
-        elif not flag and start is not None:
-            if i - start >= 2:
-                runs.append(slice(start, i))
-            start = None
-    return runs
+def _arc_length(line) -> np.ndarray:
+    """``(L,)`` cumulative length along a polyline ``(L, 2)`` (0 at its first vertex)."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
 
 
 @dataclasses.dataclass
@@ -205,13 +197,13 @@ def _road_lines(lanes, lane_raster: _Raster):
             normal = border - lane.center
             normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
             outer = ~lane_raster.hits(border + 0.6 * normal)
-            for run in _runs(outer):
+            for run in true_runs(outer):
                 # Opposite lanes that share their asphalt (highway-env's two-way road) share
                 # their edges too: keep one.
                 if not any(_covers(e.points, border[run]) for e in edges):
                     edges.append(_Edge(border[run], normal[run], lane.heading[run]))
             if lane.border_types[side] in (1, 2):
-                dividers.extend(border[run] for run in _runs(~outer))
+                dividers.extend(border[run] for run in true_runs(~outer))
     return edges, dividers
 
 
@@ -252,7 +244,7 @@ class _Placer:
 
 def _along(edge: _Edge, spacing_fn, rng):
     """Indices of edge points spaced along it by ``spacing_fn(rng)`` metres (from a random start)."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(edge.points, axis=0), axis=1))])
+    arc = _arc_length(edge.points)
     s = rng.uniform(0.0, spacing_fn(rng))
     while s < arc[-1]:
         yield int(np.searchsorted(arc, s)), s
@@ -277,7 +269,7 @@ def build_world(lanes: tuple[LaneGeometry, ...], config: WorldConfig, rng: np.ra
     kerbs = []
     for edge in edges:
         if parking > 0:
-            for run in _runs(edge.straight()):
+            for run in true_runs(edge.straight()):
                 strip = np.concatenate([edge.points[run], edge.offset(parking)[run][::-1]])
                 drivable_polygons.append(strip)
                 drivable.fill(strip)
@@ -316,14 +308,14 @@ def build_world(lanes: tuple[LaneGeometry, ...], config: WorldConfig, rng: np.ra
             for i, _ in _along(kerb, lambda r: r.uniform(8.0, 20.0) / max(config.clutter, 1e-3), rng):
                 radius = rng.uniform(0.4, 0.9)
                 c = kerb.points[i] + 3.0 * kerb.normal[i]
-                box = np.array([c[0], c[1], 0.0, 2 * radius, 2 * radius])
-                if placer.free(_box_samples(box)):
-                    placer.add("vegetation", _octagon(c[0], c[1], radius), rng.uniform(3.0, 9.0), _box_samples(box))
+                samples = _box_samples(np.array([c[0], c[1], 0.0, 2 * radius, 2 * radius]))
+                if placer.free(samples):
+                    placer.add("vegetation", _octagon(c[0], c[1], radius), rng.uniform(3.0, 9.0), samples)
             _place_buildings(placer, kerb, 4.5, config.building_probability, rng, depth=(8.0, 18.0), height=(4.0, 22.0))
             walk = kerb.offset(1.6)
             clear = ~(drivable.hits(walk) | occupied.hits(walk)
                       | drivable.hits(walk + 0.4 * kerb.normal) | drivable.hits(walk - 0.4 * kerb.normal))
-            sidewalks.extend(walk[run] for run in _runs(clear) if run.stop - run.start >= 5)
+            sidewalks.extend(walk[run] for run in true_runs(clear) if run.stop - run.start >= 5)
         else:
             for i, _ in _along(kerb, lambda r: r.uniform(3.9, 4.3), rng):
                 c = kerb.points[i] + 1.0 * kerb.normal[i]
@@ -334,9 +326,9 @@ def build_world(lanes: tuple[LaneGeometry, ...], config: WorldConfig, rng: np.ra
             for i, _ in _along(kerb, lambda r: r.uniform(4.0, 15.0) / max(config.clutter, 1e-3), rng):
                 radius = rng.uniform(0.5, 2.0)
                 c = kerb.points[i] + rng.uniform(4.0 + radius, 12.0) * kerb.normal[i]
-                box = np.array([c[0], c[1], 0.0, 2 * radius, 2 * radius])
-                if placer.free(_box_samples(box)):
-                    placer.add("vegetation", _octagon(c[0], c[1], radius), rng.uniform(1.0, 8.0), _box_samples(box))
+                samples = _box_samples(np.array([c[0], c[1], 0.0, 2 * radius, 2 * radius]))
+                if placer.free(samples):
+                    placer.add("vegetation", _octagon(c[0], c[1], radius), rng.uniform(1.0, 8.0), samples)
             _place_buildings(placer, kerb, 15.0, 0.3 * config.building_probability, rng, depth=(10.0, 30.0), height=(4.0, 15.0))
 
     pedestrians = _place_pedestrians(sidewalks, config.pedestrians_per_100m, placer, rng)
@@ -353,7 +345,7 @@ def build_world(lanes: tuple[LaneGeometry, ...], config: WorldConfig, rng: np.ra
 
 def _place_buildings(placer: _Placer, kerb: _Edge, setback, probability, rng, depth, height):
     """Buildings along a kerb: fronts ``setback`` metres out, random lengths and gaps."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(kerb.points, axis=0), axis=1))])
+    arc = _arc_length(kerb.points)
     s = rng.uniform(0.0, 10.0)
     while s < arc[-1]:
         length, gap = rng.uniform(8.0, 28.0), rng.uniform(2.0, 8.0)
@@ -370,7 +362,7 @@ def _place_buildings(placer: _Placer, kerb: _Edge, setback, probability, rng, de
 def _place_pedestrians(paths, per_100m, placer: _Placer, rng) -> Pedestrians:
     chosen_path, start, speed, size = [], [], [], []
     for p, line in enumerate(paths):
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+        arc = _arc_length(line)
         count = rng.poisson(per_100m * arc[-1] / 100.0)
         taken = []
         for s in np.sort(rng.uniform(0.0, arc[-1], count)):

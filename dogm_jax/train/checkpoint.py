@@ -28,12 +28,11 @@ class Checkpointer:
     def save(self, state, record: dict, metrics: dict | None = None):
         """Save to ``latest`` (and to ``best`` when ``metrics`` has the best metric)."""
         step = int(jax.device_get(state.step))
+        args = lambda: ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record))
         if step not in self.latest.all_steps():  # the same step saved twice is the same state
-            args = ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record))
-            self.latest.save(step, args=args, force=True)
+            self.latest.save(step, args=args(), force=True)
         if metrics is not None and self.best_metric in metrics and step not in self.best.all_steps():
-            self.best.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record)),
-                           metrics={k: float(v) for k, v in metrics.items()}, force=True)
+            self.best.save(step, args=args(), metrics={k: float(v) for k, v in metrics.items()}, force=True)
 
     def wait(self):
         self.latest.wait_until_finished()

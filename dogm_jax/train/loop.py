@@ -13,6 +13,7 @@ last good checkpoint.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -90,15 +91,17 @@ class ExperimentConfig:
         return json.loads(json.dumps(dataclasses.asdict(self), sort_keys=True, default=str))
 
     def resume_key(self) -> dict:
-        """The parts of the config a checkpoint must match to be resumed: everything but the run
-        budget and bookkeeping (max_steps, max_seconds, logging and checkpoint cadence)."""
-        key = self.to_json()
-        for name in _BOOKKEEPING:
-            key["train"].pop(name)
-        return key
+        """The parts of the config a checkpoint must match to be resumed (see `resume_key`)."""
+        return resume_key(self.to_json())
 
 
 _BOOKKEEPING = ("max_steps", "max_seconds", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints")
+
+
+def resume_key(config_json: dict) -> dict:
+    """An `ExperimentConfig.to_json` without the run budget and bookkeeping (max_steps,
+    max_seconds, logging and checkpoint cadence): what a resumed run must share."""
+    return dict(config_json, train={k: v for k, v in config_json["train"].items() if k not in _BOOKKEEPING})
 
 
 class NonFiniteLossError(RuntimeError):
@@ -131,7 +134,7 @@ class _StopSignal:
 def evaluate(state, graphdef, dataset: SequenceDataset, config: ExperimentConfig, eval_fn=None) -> dict:
     """Validation over a split: loss, and IoU@0.5 / PR-AUC / soft-IoU per future step (pooled)."""
     t = config.train
-    eval_fn = eval_fn or jax.jit(lambda s, b: steps.eval_step(s, b, graphdef=graphdef, loss_config=_loss_config(t)))
+    eval_fn = eval_fn or make_eval_fn(graphdef, t)
     counts = occupancy_metrics.empty_counts(config.model.n_future)
     losses, count = [], 0
     for batch in dataset.batches(t.batch_size, shuffle=False, drop_remainder=False, semantic_source=t.semantic_source, target=t.target):
@@ -144,6 +147,11 @@ def evaluate(state, graphdef, dataset: SequenceDataset, config: ExperimentConfig
     return {"val_loss": sum(losses) / max(count, 1), "val_iou": iou.tolist(), "val_pr_auc": auc.tolist(),
             "val_soft_iou": occupancy_metrics.soft_iou(counts).tolist(), "val_iou_mean": float(iou.mean()),
             "val_pr_auc_mean": float(auc.mean())}
+
+
+def make_eval_fn(graphdef, t: TrainConfig):
+    """The jitted `steps.eval_step` with the config's loss weights: ``fn(state, batch)``."""
+    return jax.jit(functools.partial(steps.eval_step, graphdef=graphdef, loss_config=_loss_config(t)))
 
 
 def _loss_config(t: TrainConfig) -> steps.LossConfig:
@@ -191,8 +199,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     record = {"config": config.to_json(), "epoch": 0, "batch": 0}
     if checkpointer.latest_step() is not None:
         state, saved = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state))
-        saved_key = dict(saved["config"], train={k: v for k, v in saved["config"]["train"].items() if k not in _BOOKKEEPING})
-        if saved_key != config.resume_key():
+        if resume_key(saved["config"]) != config.resume_key():
             raise ValueError(f"{workdir} holds checkpoints of another config; use a new --workdir")
         record = saved
         log(f"resumed from step {int(state.step)} (epoch {record['epoch']}, batch {record['batch']})")
@@ -208,7 +215,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     else:
         step_fn = steps.jit_train_step(graphdef, tx, config.model.latent_dim, _loss_config(t))
         place = lambda b: b
-    eval_fn = jax.jit(lambda s, b: steps.eval_step(s, b, graphdef=graphdef, loss_config=_loss_config(t)))
+    eval_fn = make_eval_fn(graphdef, t)
     metrics_file = open(workdir / "metrics.jsonl", "a")
     write = lambda entry: (metrics_file.write(json.dumps(entry) + "\n"), metrics_file.flush())
     start_time = time.perf_counter()

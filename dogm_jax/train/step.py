@@ -112,10 +112,8 @@ def eval_step(state: TrainState, batch: dict, *, graphdef, loss_config: LossConf
     Returns ``(probabilities (B, T, H, W, 1), {"loss", "bce", "kl"})``; the loss is BCE of the
     mean forecast + lambda_k KL(future || present).
     """
-    model = nnx.merge(graphdef, state.params)
-    outputs = model(batch["x"], batch["map"], batch["y"], mode="mean")
-    loss, parts = forecast_loss(outputs, batch["y"], **loss_config._asdict())
-    return jax.nn.sigmoid(outputs["logits"]), {"loss": loss, **parts}
+    loss, (parts, logits) = _loss(state.params, graphdef, batch, None, loss_config, "mean")
+    return jax.nn.sigmoid(logits), {"loss": loss, **parts}
 
 
 def jit_train_step(graphdef, tx, latent_dim: int, loss_config: LossConfig = LossConfig()):
