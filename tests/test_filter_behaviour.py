@@ -69,8 +69,8 @@ def velocity_error(params, final, cells, truth):
         # Crossing 12 m ahead, long side to the sensor: the visible face slides along itself (the
         # aperture problem), so only its two ends tell the speed. After 1 s every speed that
         # keeps a particle on the 4.5 m face (about 3.5-12.5 m/s) is still nearly as likely;
-        # measured error with seeds 1-5: 2.0-2.1 m/s after 10 frames, 1.3-1.4 after 15,
-        # 0.9-1.0 after 20 (the estimate is low: newborn mass at the leading end carries the
+        # measured error with seeds 1-5: 2.0-2.2 m/s after 10 frames, 1.0-1.1 after 20
+        # (the estimate is low: newborn mass at the leading end carries the
         # zero-mean velocity prior until the particles that kept up replace it).
         ("crossing 8 m/s", (12.0, 7.0, -np.pi / 2, 4.5, 1.9, 1.6), (0.0, -8.0), 0.8, 20),
     ],
