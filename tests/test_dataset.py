@@ -205,8 +205,8 @@ def test_batched_filtering_agrees_with_one_window_at_a_time():
         filter_windows(scene, [first + 20], config, keys[:1])
     batched = filter_windows(scene, firsts, config, keys)
     dominant = lambda image: np.argmax(np.concatenate([1.0 - image.sum(-1, keepdims=True), image], -1), -1)
-    for first, key, (to_grid, inputs, future) in zip(firsts, keys, batched):
-        single_to_grid, single_inputs, single_future = filter_windows(scene, [first], config, [key])[0]
+    for first, key, (to_grid, inputs, future, _) in zip(firsts, keys, batched):
+        single_to_grid, single_inputs, single_future, _ = filter_windows(scene, [first], config, [key])[0]
         np.testing.assert_allclose(to_grid, single_to_grid)
         for ours, theirs in ((inputs, single_inputs), (future, single_future)):
             agreement = float(np.mean(dominant(ours) == dominant(theirs)))

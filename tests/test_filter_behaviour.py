@@ -7,7 +7,7 @@ import pytest
 
 from conftest import box_world
 from dogm_jax import geometry
-from dogm_jax.filter import init, run, velocity_field
+from dogm_jax.filter import forecast, init, run, velocity_field
 
 FREE, STATIC, DYNAMIC, UNKNOWN = range(4)
 
@@ -98,3 +98,27 @@ def test_parked_car_becomes_static(small_params, simulate_small):
     print(f"parked car: {cells.sum()} observed cells, static-dominant {static_fraction:.2f}")
     assert cells.sum() >= 15
     assert static_fraction > 0.9
+
+
+def test_forecast_moves_the_dynamic_mass_at_its_velocity_and_keeps_static_mass(small_params, simulate_small):
+    # A car driving away at 5 m/s and a parked car; after 10 frames, forecast 1 s (2 x 0.5 s).
+    world = box_world((8.0, -2.0, 0.0, 4.5, 1.9, 1.6, 5.0, 0.0), (12.0, 5.0, 0.0, 4.5, 1.9, 1.6, 0.0, 0.0))
+    seq = simulate_small(world, 10)
+    final, _ = run_scene(small_params, seq)
+    images = np.asarray(forecast(final, small_params, jax.random.key(3), dt=0.5, num_steps=2))
+    assert images.shape == (2,) + small_params.grid.shape + (3,)
+    x, y = (np.asarray(a) for a in small_params.grid.cell_centers())
+    lane = np.abs(y + 2.0) < 2.0
+
+    def dynamic_centroid_x(dynamic):
+        weights = np.where(lane, dynamic, 0.0)
+        return float((weights * x).sum() / weights.sum())
+
+    now = dynamic_centroid_x(np.asarray(final.dynamic))
+    later = dynamic_centroid_x(images[1, ..., 1])
+    print(f"dynamic mass centroid x: {now:.2f} m now, {later:.2f} m forecast at +1 s")
+    assert abs((later - now) - 5.0) < 1.0
+    parked = np.asarray(geometry.box_masks(small_params.grid, jnp.asarray(seq.boxes[-1][1:2, :5]))[0])
+    assert np.sum(images[1, ..., 2][parked]) > 0.9 * np.sum(np.asarray(final.static)[parked])
+    # Without measurements nothing is born: the dynamic mass does not grow.
+    assert float(np.sum(images[1, ..., 1])) <= float(np.sum(final.dynamic)) * 1.01

@@ -61,3 +61,71 @@ def test_streaming_counts_match_a_brute_force_implementation():
         assert metrics.iou_at(counts, 0.5)[t] == pytest.approx(iou, rel=1e-6)
         soft = np.sum(p[:, t] * y[:, t]) / np.sum(p[:, t] + y[:, t] - p[:, t] * y[:, t])
         assert metrics.soft_iou(counts)[t] == pytest.approx(soft, rel=1e-5)
+
+
+def test_pr_auc_equals_scikit_learn_average_precision_of_floored_scores():
+    sklearn_metrics = pytest.importorskip("sklearn.metrics")
+    rng = np.random.default_rng(3)
+    y = (rng.uniform(size=(3, 2, 16, 16)) < 0.2).astype(np.float32)
+    p = np.clip(0.5 * y + rng.uniform(size=y.shape) * 0.7, 0.0, 1.0).astype(np.float32)
+    counts = accumulate([(p[:2], y[:2]), (p[2:], y[2:])])  # two batches: the counts stream
+    th = metrics.thresholds()
+    for step in range(2):
+        scores = p[:, step].reshape(-1)
+        floored = th[np.clip(np.searchsorted(th, scores, side="right") - 1, 0, len(th) - 1)]
+        expected = sklearn_metrics.average_precision_score(y[:, step].reshape(-1), floored)
+        assert metrics.pr_auc(counts)[step] == pytest.approx(expected, abs=1e-6)
+
+
+def test_retention_hand_case():
+    from dogm_jax.grid import GridSpec
+
+    grid = GridSpec(0.0, 10.0, 0.0, 10.0, 1.0)  # 10 x 10 cells of 1 m; row 0 at x = 9.5, col 0 at y = 9.5
+    # Two steps; vehicle 0 dynamic, vehicle 1 static, vehicle 2 not perceived, slot 3 padding.
+    boxes = np.zeros((1, 4, 2, 6), np.float32)
+    boxes[0, 0, :] = (2.0, 2.0, 0.0, 2.0, 2.0, 1.5)  # cells x, y in {1.5, 2.5}
+    boxes[0, 1, :] = (7.0, 7.0, 0.0, 2.0, 2.0, 1.5)
+    boxes[0, 2, :] = (5.0, 5.0, 0.0, 2.0, 2.0, 1.5)
+    present = np.array([[[1, 1], [1, 0], [1, 1], [0, 0]]], np.uint8)
+    perceived = np.array([[1, 1, 0, 0]], np.uint8)
+    dynamic = np.array([[1, 0, 1, 0]], np.uint8)
+    p = np.zeros((1, 2, 10, 10), np.float32)
+    cell = lambda x, y: tuple(int(np.floor(c[0])) for c in grid.cell_of(np.array([[x, y]])))
+    row, col = cell(2.5, 1.5)  # inside vehicle 0
+    p[0, 0, row, col] = 0.2  # step 0: vehicle 0 retained
+    p[0, 1, row, col] = 0.1  # step 1: exactly the threshold: not retained (p > 0.1)
+    r7, c7 = cell(7.5, 7.5)
+    p[0, :, r7, c7] = 0.9  # vehicle 1 retained at step 0; absent at step 1 (not counted)
+    r5, c5 = cell(5.5, 5.5)
+    p[0, :, r5, c5] = 0.9  # vehicle 2 is not perceived: never counted
+    counts = metrics.update_retention(metrics.empty_retention(2), p, boxes, present, perceived, dynamic, grid=grid)
+    np.testing.assert_array_equal(np.asarray(counts.total), [[1, 1], [1, 0]])
+    np.testing.assert_array_equal(np.asarray(counts.retained), [[1, 0], [1, 0]])
+    fractions = metrics.retention(counts)
+    assert fractions[metrics.DYNAMIC].tolist() == [1.0, 0.0]
+    assert fractions[metrics.STATIC, 0] == 1.0 and np.isnan(fractions[metrics.STATIC, 1])
+
+
+def test_ogm_to_vehicles_keeps_only_drivable_non_other_cells_near_vehicles():
+    from dogm_jax.eval.postprocess import disk_offsets, ogm_to_vehicles
+
+    assert len(disk_offsets(1.0)) == 5 and len(disk_offsets(2.0)) == 13
+    h = w = 9
+    dogm = np.zeros((1, 1, h, w, 3), np.float32)
+    dogm[..., 1], dogm[..., 2] = 0.3, 0.4  # occupied 0.7 everywhere
+    drivable = np.ones((1, h, w), np.float32)
+    drivable[0, :, 0] = 0  # column 0 is off the road
+    other = np.zeros((1, 1, h, w), np.float32)
+    other[0, 0, 4, 3] = 1  # a pedestrian next to the vehicle
+    vehicles = np.zeros((1, 1, h, w), np.float32)
+    vehicles[0, 0, 4, 4] = 1
+    out = np.asarray(ogm_to_vehicles(dogm, drivable, other, vehicles, resolution_m=0.5, radius_m=1.0))
+    expected = np.zeros((h, w), bool)
+    for dr, dc in disk_offsets(2.0):  # 1 m at 0.5 m cells
+        expected[4 + dr, 4 + dc] = True
+    expected[4, 3] = False
+    np.testing.assert_allclose(out[0, 0], np.where(expected, 0.7, 0.0), rtol=1e-6)
+    # Nothing is kept without vehicles; off-road cells are dropped even next to one.
+    vehicles[0, 0, 4, 4], vehicles[0, 0, 4, 1] = 0, 1
+    out = np.asarray(ogm_to_vehicles(dogm, drivable, other, vehicles, resolution_m=0.5, radius_m=1.0))
+    assert out[0, 0, :, 0].max() == 0 and out[0, 0, 4, 1] == pytest.approx(0.7) and out[0, 0, :, 5:].max() == 0

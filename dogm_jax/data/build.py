@@ -41,7 +41,7 @@ import json
 import os
 import pathlib
 import shutil
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +52,7 @@ from dogm_jax.data import raster, semantics
 from dogm_jax.data.frames import boxes_to_frame, filter_input, points_to_frame, world_to_frame
 from dogm_jax.data.semantics import DetectorConfig
 from dogm_jax.data.source import OBJECT_CLASSES, Scene, SceneSource
-from dogm_jax.filter import FilterParams, init, run
+from dogm_jax.filter import FilterParams, FilterState, init, run
 from dogm_jax.grid import GridSpec
 from dogm_jax.sim.scene import SimConfig
 
@@ -208,7 +208,16 @@ def box_perceived(grid: GridSpec, occupied, box) -> bool:
     return bool(np.asarray(occupied)[raster.polygon_cells(grid, geometry.box_corners(box, xp=np))].any())
 
 
-def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys) -> list[tuple]:
+class FilteredWindow(NamedTuple):
+    """The filter's output for one window (filter grid)."""
+
+    to_grid: np.ndarray  # (4, 4) world -> grid frame transform
+    inputs: np.ndarray  # (input_frames, H, W, 3) DOGM images of the input frames
+    future: np.ndarray  # (num_targets - 1, H, W, 3) DOGM images at the future target times
+    present: FilterState  # the filter state at the last input frame (for `dogm_jax.filter.forecast`)
+
+
+def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys) -> list[FilteredWindow]:
     """Run the filter over windows of a scene, each in its own grid frame.
 
     One window runs as the jitted `run` (a `lax.scan` over its frames); several run together as
@@ -216,9 +225,7 @@ def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys) -
     window, so CPU builds use batches of one, see `BuildConfig.filter_batch`).
 
     Returns:
-      Per window ``(to_grid, inputs, future)``: world -> grid transform, the DOGM images
-      ``(10, H, W, 3)`` of the input frames and ``(num_targets - 1, H, W, 3)`` at the future
-      target times.
+      A `FilteredWindow` per window.
     """
     params = config.filter
     origins = [scene.frames[first].ego_pose for first in firsts]
@@ -250,11 +257,12 @@ def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys) -
     _, out_future = segment(state, inputs_future, keys_future, batched)
     images_in = np.asarray(out_in.image).reshape((len(firsts), n_in) + params.grid.shape + (3,))
     images_future = np.asarray(out_future.image).reshape((len(firsts), -1) + params.grid.shape + (3,))
-    return [(world_to_frame(origin), images_in[b, config.warmup_frames:], images_future[b, future_index])
+    present = lambda b: jax.tree_util.tree_map(lambda a: a[b], state) if batched else state
+    return [FilteredWindow(world_to_frame(origin), images_in[b, config.warmup_frames:], images_future[b, future_index], present(b))
             for b, origin in enumerate(origins)]
 
 
-def filter_window(scene: Scene, first: int, config: BuildConfig, key):
+def filter_window(scene: Scene, first: int, config: BuildConfig, key) -> FilteredWindow:
     """`filter_windows` for one window (no batching)."""
     return filter_windows(scene, [first], config, [key])[0]
 
@@ -266,7 +274,7 @@ def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.ran
     """
     grid, net = config.filter.grid, config.network_grid
     size = net.shape
-    to_grid, inputs, future = filter_window(scene, first, config, key) if filtered is None else filtered
+    to_grid, inputs, future, _ = filter_window(scene, first, config, key) if filtered is None else filtered
     static, dynamic = inputs[..., 2], inputs[..., 1]
     occupied = static + dynamic > config.occupied_threshold
     stats = WindowStats(sequences=1)

@@ -115,6 +115,19 @@ class SequenceDataset:
         arrays = self._shard(shard)
         return {field: np.asarray(array[index - self._offsets[shard]]) for field, array in arrays.items()}
 
+    def window(self, index: int) -> tuple[str, int]:
+        """``(scene name, first input frame)`` of sequence ``index`` (from its shard's meta.json)."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"sequence {index} out of range for {len(self)} sequences")
+        shard = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        path = self.root / self.split / self.shards[shard]["name"] / "meta.json"
+        try:
+            windows = json.loads(path.read_text())["windows"]
+        except (OSError, ValueError, KeyError) as error:
+            raise DatasetError(f"{path} is missing or has no window list ({error}); {_rebuild_hint(self.root)}") from None
+        name, first = windows[index - self._offsets[shard]]
+        return str(name), int(first)
+
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         return decode(self.raw(index))
 

@@ -8,16 +8,25 @@ ratio is taken), per future step; not averaged per sample.
 - PR-AUC over 100 linearly spaced thresholds in [0, 1]: the area under the precision-recall
   curve traced by them, step-wise (average precision): ``sum_k (R_k - R_{k+1}) * P_k`` with
   thresholds rising in k and ``R_100 = 0``. (Trapezoids closed at (recall 0, precision 1) would
-  give a constant predictor ``(1 + base rate) / 2`` instead of the base rate.)
+  give a constant predictor ``(1 + base rate) / 2`` instead of the base rate.) This equals
+  scikit-learn's ``average_precision_score`` of the probabilities floored to the thresholds.
+- Vehicle retention (`RetentionCounts`): per vehicle perceived in the input (the ego is not
+  among the dataset's vehicles), per future step where it is present: is any cell with
+  ``p > 0.1`` inside its ground-truth box (cell centre inside)? Pooled over all vehicles of the
+  dataset, separately for dynamic and static ones (moving or not at the present frame).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from dogm_jax import geometry
+from dogm_jax.grid import GridSpec
 
 NUM_THRESHOLDS = 100
 
@@ -93,3 +102,54 @@ def pr_auc(counts: OccupancyCounts) -> np.ndarray:
     # Thresholds rise along axis 1, so recall falls to 0 beyond the last one.
     recall_next = np.concatenate([recall[:, 1:], np.zeros_like(recall[:, :1])], axis=1)
     return np.sum((recall - recall_next) * precision, axis=1)
+
+
+RETENTION_THRESHOLD = 0.1
+DYNAMIC, STATIC = 0, 1  # rows of `RetentionCounts`
+
+
+class RetentionCounts(NamedTuple):
+    """Pooled vehicle counts ``(2, T)``: rows [dynamic, static], per future step."""
+
+    retained: jax.Array  # vehicles with some p > threshold cell inside their box
+    total: jax.Array  # vehicles perceived in the input and present at the step
+
+
+def empty_retention(num_steps: int) -> RetentionCounts:
+    z = jnp.zeros((2, num_steps), jnp.float32)
+    return RetentionCounts(z, z)
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "threshold"))
+def update_retention(counts: RetentionCounts, probabilities, boxes, present, perceived, dynamic, *, grid: GridSpec,
+                     threshold: float = RETENTION_THRESHOLD) -> RetentionCounts:
+    """Add a batch.
+
+    Args:
+      probabilities: ``(B, T, H, W[, 1])`` predicted vehicle occupancy on ``grid``.
+      boxes: ``(B, V, T, >=5)`` vehicle boxes (grid frame) at the same T steps; present
+        ``(B, V, T)``; perceived, dynamic ``(B, V)`` (0/1; padding slots are not perceived).
+      grid: the grid of ``probabilities`` (`SequenceDataset.network_grid`).
+    """
+    b, t = probabilities.shape[:2]
+    hot = probabilities.reshape((b * t,) + grid.shape) > threshold  # (B * T, H, W)
+    v = boxes.shape[1]
+    flat_boxes = jnp.asarray(boxes, jnp.float32)[..., :5].reshape(-1, 5)  # (B * V * T, 5)
+    frame_of_box = (jnp.arange(b)[:, None, None] * t + jnp.arange(t)[None, None, :]).repeat(v, 1).reshape(-1)
+
+    def box_hit(box_and_frame):
+        box, frame = box_and_frame
+        return jnp.any(geometry.box_masks(grid, box[None])[0] & hot[frame])
+
+    # Boxes in chunks of 256 (lax.map): all (B * V * T, H, W) masks at once would not fit at 256 x 256.
+    hit = jax.lax.map(box_hit, (flat_boxes, frame_of_box), batch_size=256).reshape(b, v, t)
+    counted = (jnp.asarray(present) > 0) & (jnp.asarray(perceived) > 0)[..., None]  # (B, V, T)
+    is_dynamic = (jnp.asarray(dynamic) > 0)[..., None]
+    rows = lambda x: jnp.stack([jnp.sum(x & is_dynamic, axis=(0, 1)), jnp.sum(x & ~is_dynamic, axis=(0, 1))]).astype(jnp.float32)
+    return RetentionCounts(counts.retained + rows(counted & hit), counts.total + rows(counted))
+
+
+def retention(counts: RetentionCounts) -> np.ndarray:
+    """``(2, T)`` retained fraction, rows [dynamic, static]; NaN where no vehicle was counted."""
+    retained, total = np.asarray(counts.retained), np.asarray(counts.total)
+    return np.where(total > 0, retained / np.maximum(total, 1.0), np.nan)

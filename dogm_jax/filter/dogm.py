@@ -42,6 +42,7 @@ step uses, and `step_with_noise` is deterministic given them (`reference.py` con
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -406,6 +407,37 @@ def velocity_field(state: FilterState, params: FilterParams):
     var_y = jnp.maximum(second[..., 2] - mean[..., 1] ** 2, 0.0)
     cov = jnp.where(has[..., None], jnp.stack([var_x, cov_xy, var_y], -1), 0.0)
     return mean, cov
+
+
+def forecast(state: FilterState, params: FilterParams, key, dt: float, num_steps: int, *, age: bool = False):
+    """The filter's own forward prediction: `predict` steps without measurements.
+
+    Particles move at constant velocity (with the process noise) and carry the dynamic mass; the
+    free and static masses stay. By default nothing is aged: ageing models how stale unobserved
+    evidence gets, and with it a 2.5 s forecast would mostly fade into unknown
+    (``age=True`` keeps it, for the filter's exact prediction model).
+
+    Args:
+      state: the `FilterState` at the present time; dt: seconds per forecast step (static);
+      num_steps: static.
+    Returns:
+      ``(num_steps, H, W, 3)`` `dogm_image` at ``dt, 2 dt, ...``.
+    """
+    if not age:
+        params = dataclasses.replace(params, ageing_time_constant_s=1e30)  # exp(-dt / tau) = 1
+    return _forecast(state, params, key, dt, num_steps)
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "num_steps"))
+def _forecast(state: FilterState, params: FilterParams, key, dt: float, num_steps: int):
+    def body(carry, k):
+        pred = predict(carry, jnp.float32(dt), draw_step_noise(k, params), params)
+        # Particle weights capped as the cell's D (what `update` would do with a vacuous measurement).
+        particles = pred.particles._replace(weight=pred.particles.weight * pred.cap.reshape(-1)[pred.cell])
+        new = FilterState(pred.free, pred.static, pred.dynamic, pred.unknown, particles)
+        return new, dogm_image(new)
+
+    return jax.lax.scan(body, state, jax.random.split(key, num_steps))[1]
 
 
 class StepOutput(NamedTuple):
