@@ -164,6 +164,28 @@ class BuildConfig:
         return json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
 
 
+def config_from_json(data: dict) -> BuildConfig:
+    """The `BuildConfig` of ``json.loads(config.to_json())`` (as stored in a manifest)."""
+    return _dataclass_from_json(BuildConfig, data)
+
+
+def _dataclass_from_json(cls, data: dict):
+    # Field types are read off the defaults: nested configs are dataclasses, sequences tuples.
+    template = cls()
+    unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no fields {sorted(unknown)} (a config of another dogm_jax version?)")
+    values = {}
+    for name, value in data.items():
+        default = getattr(template, name)
+        if dataclasses.is_dataclass(default):
+            value = _dataclass_from_json(type(default), value)
+        elif isinstance(default, tuple):
+            value = tuple(value)
+        values[name] = value
+    return cls(**values)
+
+
 def window_starts(num_frames: int, config: BuildConfig) -> list[int]:
     """First input frame index of every window of a scene of ``num_frames`` frames."""
     starts, first = [], config.warmup_frames

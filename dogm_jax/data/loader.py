@@ -187,8 +187,9 @@ def decode(raw: dict[str, np.ndarray], semantic_source: str = "annotations", tar
 
     Returns a dict with ``x`` (10, h, w, 4) = DOGM + the semantics of ``semantic_source``
     ("annotations" or "detector"); ``map`` (h, w, 3); ``y`` (6, h, w, 1) = the ``target``
-    variant ("perceived" or "all"); ``future_dogm`` (5, h, w, 3); ``drivable`` (h, w) and
-    ``other`` (6, h, w) float32 0/1; and the ``vehicle_*`` fields as stored.
+    variant ("perceived" or "all"); ``future_dogm`` (5, h, w, 3); ``drivable`` (h, w),
+    ``other`` (6, h, w) and ``target_all`` (6, h, w) float32 0/1 (every annotated vehicle: the
+    OGM post-processing needs it whatever the target); and the ``vehicle_*`` fields as stored.
     """
     if semantic_source not in SEMANTIC_SOURCES:
         raise ValueError(f"semantic_source must be one of {SEMANTIC_SOURCES}, got {semantic_source!r}")
@@ -204,6 +205,7 @@ def decode(raw: dict[str, np.ndarray], semantic_source: str = "annotations", tar
         "future_dogm": raw["future_dogm"].astype(np.float32) * scale,
         "drivable": raw["drivable"].astype(np.float32),
         "other": raw["other"].astype(np.float32),
+        "target_all": raw["target_all"].astype(np.float32),
         "vehicle_id": raw["vehicle_id"],
         "vehicle_box": raw["vehicle_box"],
         "vehicle_present": raw["vehicle_present"],

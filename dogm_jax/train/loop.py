@@ -24,8 +24,8 @@ import jax
 
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.data.loader import SequenceDataset
-from dogm_jax.eval import metrics as occupancy_metrics
-from dogm_jax.models.forecaster import ForecasterConfig
+from dogm_jax.eval import evaluate as evaluation
+from dogm_jax.models import ModelConfig
 from dogm_jax.train import step as steps
 from dogm_jax.train.checkpoint import Checkpointer
 
@@ -76,7 +76,7 @@ class ExperimentConfig:
     """
 
     data: BuildConfig
-    model: ForecasterConfig
+    model: ModelConfig
     train: TrainConfig
     dataset_dir: str
 
@@ -132,26 +132,13 @@ class _StopSignal:
 
 
 def evaluate(state, graphdef, dataset: SequenceDataset, config: ExperimentConfig, eval_fn=None) -> dict:
-    """Validation over a split: loss, and IoU@0.5 / PR-AUC / soft-IoU per future step (pooled)."""
+    """Validation over a split: loss, and the paper's metrics per future step (pooled; see
+    `dogm_jax.eval.evaluate.summarize`), each key prefixed ``val_``."""
     t = config.train
-    eval_fn = eval_fn or make_eval_fn(graphdef, t)
-    counts = occupancy_metrics.empty_counts(config.model.n_future)
-    losses, count = [], 0
-    for batch in dataset.batches(t.batch_size, shuffle=False, drop_remainder=False, semantic_source=t.semantic_source, target=t.target):
-        model_batch = {k: batch[k] for k in ("x", "map", "y", "index")}
-        probabilities, parts = eval_fn(state, model_batch)
-        counts = occupancy_metrics.update_counts(counts, probabilities[:, 1:], batch["y"][:, 1:])
-        losses.append(float(parts["loss"]) * len(batch["index"]))
-        count += len(batch["index"])
-    iou, auc = occupancy_metrics.iou_at(counts, 0.5), occupancy_metrics.pr_auc(counts)
-    return {"val_loss": sum(losses) / max(count, 1), "val_iou": iou.tolist(), "val_pr_auc": auc.tolist(),
-            "val_soft_iou": occupancy_metrics.soft_iou(counts).tolist(), "val_iou_mean": float(iou.mean()),
-            "val_pr_auc_mean": float(auc.mean())}
-
-
-def make_eval_fn(graphdef, t: TrainConfig):
-    """The jitted `steps.eval_step` with the config's loss weights: ``fn(state, batch)``."""
-    return jax.jit(functools.partial(steps.eval_step, graphdef=graphdef, loss_config=_loss_config(t)))
+    predict = evaluation.trained_predictor(config.model, graphdef, state, dataset.network_grid, _loss_config(t), eval_fn)
+    result = evaluation.run_evaluation(dataset, predict, batch_size=t.batch_size, semantic_source=t.semantic_source,
+                                       target=t.target, n_future=config.model.n_future)
+    return {f"val_{name}": value for name, value in result.items()}
 
 
 def _loss_config(t: TrainConfig) -> steps.LossConfig:
@@ -215,7 +202,8 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     else:
         step_fn = steps.jit_train_step(graphdef, tx, config.model.latent_dim, _loss_config(t))
         place = lambda b: b
-    eval_fn = make_eval_fn(graphdef, t)
+    eval_fn = evaluation.make_eval_fn(graphdef, _loss_config(t))
+    keys = steps.batch_keys(config.model)
     metrics_file = open(workdir / "metrics.jsonl", "a")
     write = lambda entry: (metrics_file.write(json.dumps(entry) + "\n"), metrics_file.flush())
     start_time = time.perf_counter()
@@ -232,7 +220,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                 batches = train_set.batches(t.batch_size, seed=t.seed, epoch=epoch, skip=skip,
                                             semantic_source=t.semantic_source, target=t.target)
                 for batch_index, batch in enumerate(batches, start=skip):
-                    model_batch = place({k: batch[k] for k in ("x", "map", "y", "index")})
+                    model_batch = place({k: batch[k] for k in keys})
                     state, metrics = step_fn(state, model_batch)
                     metrics = {k: float(v) for k, v in metrics.items()}
                     step = int(state.step)
@@ -244,8 +232,8 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                     if step % t.log_every_steps == 0:
                         rate = window_samples / max(time.perf_counter() - window_start, 1e-9)
                         write({"step": step, "epoch": epoch, **metrics, "samples_per_s": rate})
-                        log(f"epoch {epoch + 1}/{t.epochs} step {step} loss {metrics['loss']:.4f} "
-                            f"(bce {metrics['bce']:.4f} kl {metrics['kl']:.3f}) {rate:.1f} samples/s")
+                        parts = " ".join(f"{k} {v:.4f}" for k, v in metrics.items() if k not in ("loss", "grad_norm"))
+                        log(f"epoch {epoch + 1}/{t.epochs} step {step} loss {metrics['loss']:.4f} ({parts}) {rate:.1f} samples/s")
                         window_start, window_samples = time.perf_counter(), 0
                     out_of_budget = (t.max_steps is not None and step >= t.max_steps) or (
                         t.max_seconds is not None and time.perf_counter() - start_time >= t.max_seconds)

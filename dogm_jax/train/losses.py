@@ -1,4 +1,5 @@
-"""The paper's loss: lambda_b * BCE(pos_weight) + lambda_k * KL(future || present)."""
+"""The paper's loss: lambda_b * BCE(pos_weight) + lambda_k * KL(future || present); and the same
+BCE for the OGM baselines (plus PredRNN v2's decoupling term)."""
 
 from __future__ import annotations
 
@@ -29,3 +30,11 @@ def forecast_loss(outputs: dict, targets, *, pos_weight: float = 5.0, lambda_bce
     bce = weighted_bce(outputs["logits"], targets, pos_weight)
     kl = gaussian_kl(outputs["future_mu"], outputs["future_log_sigma"], outputs["present_mu"], outputs["present_log_sigma"])
     return lambda_bce * bce + lambda_kl * kl, {"bce": bce, "kl": kl}
+
+
+def ogm_loss(outputs: dict, future_dogm, *, pos_weight: float = 5.0, lambda_bce: float = 1.0, decouple_weight: float = 0.0):
+    """``(loss, {"bce", "decoupling"})`` of an `OGMPredictor`: the weighted BCE of its logits
+    ``(B, 5, H, W, 3)`` against the filter's future DOGM images (soft targets in [0, 1]), plus
+    ``decouple_weight`` times the decoupling term."""
+    bce = weighted_bce(outputs["logits"], future_dogm, pos_weight)
+    return lambda_bce * bce + decouple_weight * outputs["decoupling"], {"bce": bce, "decoupling": outputs["decoupling"]}

@@ -33,8 +33,9 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
-from dogm_jax.train.losses import forecast_loss
+from dogm_jax.models import ModelConfig, build_model
+from dogm_jax.models.ogm import OGMConfig, OGMPredictor
+from dogm_jax.train.losses import forecast_loss, ogm_loss
 
 
 class TrainState(NamedTuple):
@@ -65,10 +66,10 @@ def make_optimizer(learning_rate: float, *, grad_clip: float | None = None, weig
     return optax.chain(optax.clip_by_global_norm(grad_clip), adam) if grad_clip else adam
 
 
-def create_state(model_config: ForecasterConfig, tx: optax.GradientTransformation, seed: int):
+def create_state(model_config: ModelConfig, tx: optax.GradientTransformation, seed: int):
     """``(graphdef, TrainState)``: a freshly initialised model (from ``seed``) and optimizer."""
     params_key, train_key = jax.random.split(jax.random.key(seed))
-    model = Forecaster(model_config, rngs=nnx.Rngs(params=params_key))
+    model = build_model(model_config, rngs=nnx.Rngs(params=params_key))
     graphdef, params = nnx.split(model, nnx.Param)
     state = TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jax.random.key_data(train_key))
     return graphdef, state
@@ -79,19 +80,32 @@ def sample_noise(key, index, latent_dim: int):
     return jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(key, i), (latent_dim,)))(index)
 
 
+def batch_keys(model_config: ModelConfig) -> tuple[str, ...]:
+    """The loader fields a model's step reads (see `dogm_jax.data.loader.decode`)."""
+    if isinstance(model_config, OGMConfig):
+        return ("x", "future_dogm", "index")  # DOGM frames in, the filter's future DOGM out
+    return ("x", "map", "y", "index")
+
+
 def _loss(params, graphdef, batch, noise, loss_config: LossConfig, mode: str):
     model = nnx.merge(graphdef, params)
-    outputs = model(batch["x"], batch["map"], batch["y"], mode=mode, noise=noise)
-    loss, parts = forecast_loss(outputs, batch["y"], **loss_config._asdict())
+    if isinstance(model, OGMPredictor):
+        outputs = model(batch["x"][..., :3])
+        loss, parts = ogm_loss(outputs, batch["future_dogm"], pos_weight=loss_config.pos_weight,
+                               lambda_bce=loss_config.lambda_bce, decouple_weight=model.config.decouple_weight)
+    else:
+        outputs = model(batch["x"], batch["map"], batch["y"], mode=mode, noise=noise)
+        loss, parts = forecast_loss(outputs, batch["y"], **loss_config._asdict())
     return loss, (parts, outputs["logits"])
 
 
 def train_step(state: TrainState, batch: dict, *, graphdef, tx, latent_dim: int, loss_config: LossConfig = LossConfig(),
                axis_name=None):
-    """One optimisation step. batch: ``x``, ``map``, ``y`` and ``index`` (see the loader);
-    ``latent_dim``: the model's (`ForecasterConfig.latent_dim`).
+    """One optimisation step. batch: the `batch_keys` of the model (see the loader);
+    ``latent_dim``: the model's (`ForecasterConfig.latent_dim`; 0 for an `OGMPredictor`).
 
-    Returns ``(new_state, metrics)`` with ``loss``, ``bce``, ``kl``, ``grad_norm`` (scalars).
+    Returns ``(new_state, metrics)`` with ``loss``, the loss parts (forecaster: ``bce``, ``kl``;
+    OGM predictor: ``bce``, ``decoupling``) and ``grad_norm`` (scalars).
     """
     key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     noise = sample_noise(key, batch["index"], latent_dim)
@@ -100,7 +114,7 @@ def train_step(state: TrainState, batch: dict, *, graphdef, tx, latent_dim: int,
     if axis_name is not None:
         grads = jax.lax.pmean(grads, axis_name)
         metrics = jax.lax.pmean(metrics, axis_name)
-    metrics["grad_norm"] = optax.global_norm(grads)
+    metrics["grad_norm"] = optax.tree.norm(grads)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     return TrainState(params, opt_state, state.step + 1, state.rng), metrics
@@ -109,8 +123,9 @@ def train_step(state: TrainState, batch: dict, *, graphdef, tx, latent_dim: int,
 def eval_step(state: TrainState, batch: dict, *, graphdef, loss_config: LossConfig = LossConfig()):
     """Deterministic evaluation: the present distribution's mean.
 
-    Returns ``(probabilities (B, T, H, W, 1), {"loss", "bce", "kl"})``; the loss is BCE of the
-    mean forecast + lambda_k KL(future || present).
+    Returns ``(probabilities, {"loss", parts})``: a forecaster's ``(B, 6, H, W, 1)`` vehicle
+    probabilities (loss: BCE of the mean forecast + lambda_k KL(future || present)), an OGM
+    predictor's ``(B, 5, H, W, 3)`` DOGM images.
     """
     loss, (parts, logits) = _loss(state.params, graphdef, batch, None, loss_config, "mean")
     return jax.nn.sigmoid(logits), {"loss": loss, **parts}

@@ -1,0 +1,165 @@
+"""Evaluating predictors over a dataset split with the paper's metrics.
+
+A *predictor* is a function ``predict(batch) -> {"vehicles": (B, 5, h, w), ...}``: the vehicle
+occupancy probabilities at t+0.5 ... t+2.5 s for a loader batch (`SequenceDataset.batches`),
+plus optional scalars (a validation loss) that `run_evaluation` averages over sequences.
+
+- `trained_predictor`: a trained forecaster (the present distribution's mean) or OGM predictor
+  (its DOGM forecast, turned into vehicles by `postprocess.ogm_to_vehicles`).
+- `persistence_predictor`: the last input DOGM frame held for 2.5 s (then post-processed).
+- `filter_forecast_predictor`: the DOGM filter's own forward prediction (`filter.forecast`): the
+  filter is rerun over the window's frames from the dataset's scene source (same keys as the
+  build, so its state is the one the stored inputs came from) and predicts on without
+  measurements; post-processed like the OGM predictors.
+
+`run_evaluation` accumulates the pooled metrics (`metrics.OccupancyCounts`,
+`metrics.RetentionCounts`) over a split and returns `summarize`'s dict.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dogm_jax.data import build, raster
+from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.eval import metrics
+from dogm_jax.eval.postprocess import ogm_to_vehicles
+from dogm_jax.filter import forecast
+from dogm_jax.grid import GridSpec
+from dogm_jax.models import ModelConfig
+from dogm_jax.models.ogm import OGMConfig
+from dogm_jax.train import step as steps
+
+Predict = Callable[[dict], dict]
+
+
+def dogm_to_vehicles(dogm, batch: dict, grid: GridSpec):
+    """`ogm_to_vehicles` with the masks of a loader batch; dogm ``(B, 5, h, w, 3)`` at t+0.5 ...."""
+    return ogm_to_vehicles(dogm, batch["drivable"], batch["other"][:, 1:], batch["target_all"][:, 1:],
+                           resolution_m=grid.resolution_m)
+
+
+def make_eval_fn(graphdef, loss_config: steps.LossConfig):
+    """The jitted `steps.eval_step`: ``fn(state, model_batch) -> (probabilities, loss parts)``."""
+    return jax.jit(functools.partial(steps.eval_step, graphdef=graphdef, loss_config=loss_config))
+
+
+def trained_predictor(model_config: ModelConfig, graphdef, state: steps.TrainState, grid: GridSpec,
+                      loss_config: steps.LossConfig = steps.LossConfig(), eval_fn=None) -> Predict:
+    """A trained model as a predictor; also reports its validation ``loss``."""
+    eval_fn = eval_fn or make_eval_fn(graphdef, loss_config)
+    keys = steps.batch_keys(model_config)
+
+    def predict(batch):
+        probabilities, parts = eval_fn(state, {k: batch[k] for k in keys})
+        if isinstance(model_config, OGMConfig):
+            vehicles = dogm_to_vehicles(probabilities, batch, grid)
+        else:
+            vehicles = probabilities[:, 1:, ..., 0]
+        return {"vehicles": vehicles, "loss": parts["loss"]}
+
+    return predict
+
+
+def persistence_predictor(grid: GridSpec, n_future: int = 5) -> Predict:
+    """The last input frame's DOGM, unchanged at every future step."""
+
+    def predict(batch):
+        last = jnp.asarray(batch["x"][:, -1, ..., :3])
+        return {"vehicles": dogm_to_vehicles(jnp.repeat(last[:, None], n_future, axis=1), batch, grid)}
+
+    return predict
+
+
+def filter_forecast_predictor(dataset: SequenceDataset, config: build.BuildConfig, age: bool = False) -> Predict:
+    """The filter's forward prediction from each window's present state (see the module docstring).
+
+    config: the dataset's `BuildConfig` (`build_config_of(dataset)`); its scene source must be
+    available (the simulator always is).
+    """
+    source = build.make_source(config)
+    names = list(source.scene_names())
+    cached: dict[str, object] = {}
+    size = config.network_grid.shape
+
+    def future_dogm(index: int):
+        name, first = dataset.window(index)
+        if name not in cached:
+            cached.clear()  # one scene at a time (windows of a scene are consecutive)
+            cached[name] = build.materialize(source.load_scene(name))
+        scene = cached[name]
+        window = build.window_starts(len(scene), config).index(first)
+        key, _ = build.window_key_and_rng(config, names.index(name), window)
+        present = build.filter_window(scene, first, config, key).present
+        present_index = first + config.input_frames - 1
+        dt = scene.frames[present_index + config.target_step_frames].timestamp_s - scene.frames[present_index].timestamp_s
+        images = forecast(present, config.filter, jax.random.fold_in(key, 1), dt=float(dt),
+                          num_steps=config.num_targets - 1, age=age)
+        return raster.area_resize(np.asarray(images), size)
+
+    def predict(batch):
+        dogm = np.stack([future_dogm(int(i)) for i in batch["index"]])
+        return {"vehicles": dogm_to_vehicles(jnp.asarray(dogm), batch, dataset.network_grid)}
+
+    return predict
+
+
+def build_config_of(dataset: SequenceDataset) -> build.BuildConfig:
+    """The `BuildConfig` stored in a dataset's manifest."""
+    return build.config_from_json(dataset.manifest["config"])
+
+
+def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: int = 8,
+                   semantic_source: str = "annotations", target: str = "perceived", n_future: int = 5,
+                   progress: Callable[[int, int], None] | None = None) -> dict:
+    """Evaluate ``predict`` over every sequence of ``dataset`` (in order). Returns `summarize`'s dict.
+
+    progress: called as ``progress(done, total)`` after each batch.
+    """
+    grid = dataset.network_grid
+    counts, kept = metrics.empty_counts(n_future), metrics.empty_retention(n_future)
+    scalar_sums: dict[str, float] = {}
+    done = 0
+    for batch in dataset.batches(batch_size, shuffle=False, drop_remainder=False, semantic_source=semantic_source,
+                                 target=target):
+        out = predict(batch)
+        vehicles = out["vehicles"]
+        counts = metrics.update_counts(counts, vehicles, batch["y"][:, 1:])
+        kept = metrics.update_retention(kept, vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
+                                        batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
+        n = len(batch["index"])
+        for name, value in out.items():
+            if name != "vehicles":
+                scalar_sums[name] = scalar_sums.get(name, 0.0) + float(value) * n
+        done += n
+        if progress:
+            progress(done, len(dataset))
+    return summarize(counts, kept, {name: total / max(done, 1) for name, total in scalar_sums.items()}, done)
+
+
+def summarize(counts: metrics.OccupancyCounts, kept: metrics.RetentionCounts, scalars: dict, sequences: int) -> dict:
+    """Per-step lists (t+0.5 ... t+2.5 s) and horizon summaries.
+
+    ``soft_iou`` / ``iou`` (at 0.5) / ``pr_auc`` and their ``*_mean`` over the steps (Table I's
+    "over the 2.5 s horizon" is the soft-IoU mean); ``retention_dynamic`` / ``retention_static``
+    per step and ``*_at_2.5s``; ``vehicles_dynamic`` / ``vehicles_static``: how many vehicles
+    were counted at 2.5 s; ``sequences``; plus the averaged scalars (e.g. ``loss``).
+    """
+    fractions = metrics.retention(kept)
+    totals = np.asarray(kept.total)
+    soft, iou, auc = metrics.soft_iou(counts), metrics.iou_at(counts, 0.5), metrics.pr_auc(counts)
+    as_list = lambda a: [float(v) for v in a]
+    return {
+        "soft_iou": as_list(soft), "iou": as_list(iou), "pr_auc": as_list(auc),
+        "soft_iou_mean": float(soft.mean()), "iou_mean": float(iou.mean()), "pr_auc_mean": float(auc.mean()),
+        "retention_dynamic": as_list(fractions[metrics.DYNAMIC]), "retention_static": as_list(fractions[metrics.STATIC]),
+        "retention_dynamic_at_2.5s": float(fractions[metrics.DYNAMIC, -1]),
+        "retention_static_at_2.5s": float(fractions[metrics.STATIC, -1]),
+        "vehicles_dynamic": int(totals[metrics.DYNAMIC, -1]), "vehicles_static": int(totals[metrics.STATIC, -1]),
+        "sequences": sequences, **scalars,
+    }
