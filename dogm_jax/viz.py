@@ -150,3 +150,59 @@ def save_frame_and_dogm(path, frame, vector_map, grid_pose, grid: GridSpec, stat
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def time_coded_image(masks, map_image, cmap: str = "plasma") -> np.ndarray:
+    """Occupancy at several times in one RGB image ``(H, W, 3)`` over the map.
+
+    Args:
+      masks: ``(T, H, W)`` bool, time order; each cell takes the colour of the *earliest* time it
+        is occupied (``cmap`` from dark = first to bright = last).
+      map_image: ``(H, W, 3)`` `dogm_jax.data.raster.map_raster` channels: drivable area in light
+        grey, lane lines darker, the rest white.
+    """
+    masks = np.asarray(masks, bool)
+    image = np.ones(masks.shape[1:] + (3,), np.float32)
+    image[np.asarray(map_image)[..., 0] > 0.5] = 0.85
+    image[np.asarray(map_image)[..., 1] > 0.5] = 0.65
+    colors = plt.get_cmap(cmap)(np.linspace(0.0, 0.9, len(masks)))[:, :3]
+    for t in reversed(range(len(masks))):  # earliest drawn last, on top
+        image[masks[t]] = colors[t]
+    return image
+
+
+def save_forecast_figure(path, grid: GridSpec, sample: dict, mean_probabilities, sampled_probabilities=(),
+                         threshold: float = 0.5, title: str = ""):
+    """Fig. 5-like panels of one sequence.
+
+    Input DOGM frames at t-0.9 s and t (cells the semantic channel labels as vehicle outlined in
+    yellow), the ground truth at 0.0 ... 2.5 s colour-coded by time over the map, the mean
+    forecast and each sampled future (cells with ``p >= threshold``) in the same code.
+
+    Args:
+      sample: a decoded sequence (`dogm_jax.data.loader.decode`) with ``x``, ``map``, ``y``.
+      mean_probabilities: ``(6, H, W)`` (or ``(6, H, W, 1)``); sampled_probabilities: a list of those.
+    """
+    extent = grid.extent_imshow()
+    x, y, map_image = np.asarray(sample["x"]), np.asarray(sample["y"])[..., 0] > 0.5, np.asarray(sample["map"])
+    squeeze = lambda p: np.asarray(p).reshape(y.shape)
+    panels = [(np.clip(x[0, ..., :3], 0, 1), "input t-0.9 s", x[0, ..., 3]), (np.clip(x[-1, ..., :3], 0, 1), "input t", x[-1, ..., 3]),
+              (time_coded_image(y, map_image), "ground truth 0.0-2.5 s", None),
+              (time_coded_image(squeeze(mean_probabilities) >= threshold, map_image), "forecast (mean)", None)]
+    panels += [(time_coded_image(squeeze(p) >= threshold, map_image), f"sampled future {k + 1}", None)
+               for k, p in enumerate(sampled_probabilities)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels), 3.9))
+    for ax, (image, label, labels) in zip(np.atleast_1d(axes), panels):
+        ax.imshow(image, extent=extent, interpolation="nearest")
+        if labels is not None and labels.max() > 0.5:
+            ax.contour(labels > 0.5, levels=[0.5], colors="yellow", linewidths=0.6, extent=extent, origin="upper")
+        ax.set_title(label, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    colors = plt.get_cmap("plasma")(np.linspace(0.0, 0.9, y.shape[0]))
+    handles = [plt.Line2D([], [], color=c, linewidth=4, label=f"{0.5 * t:.1f} s") for t, c in enumerate(colors)]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

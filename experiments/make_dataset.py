@@ -18,8 +18,8 @@ import time
 from dogm_jax.data.build import BuildConfig, build_dataset
 
 
-def load_experiment(path):
-    """``get_config()`` of a config file: an `ExperimentConfig` (or a bare `BuildConfig`)."""
+def load_config_module(path):
+    """A config file as a module (it defines ``get_config()``, and optionally ``ogm_model(kind)``)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise SystemExit(f"config file {path} not found (configs live in experiments/configs/)")
@@ -28,7 +28,12 @@ def load_experiment(path):
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise SystemExit(f"{path} defines no get_config(); it must return a dogm_jax.data.build.BuildConfig")
-    return module.get_config()
+    return module
+
+
+def load_experiment(path):
+    """``get_config()`` of a config file: an `ExperimentConfig` (or a bare `BuildConfig`)."""
+    return load_config_module(path).get_config()
 
 
 def load_config(path) -> BuildConfig:

@@ -145,6 +145,30 @@ def _loss_config(t: TrainConfig) -> steps.LossConfig:
     return steps.LossConfig(pos_weight=t.pos_weight, lambda_bce=t.lambda_bce, lambda_kl=t.lambda_kl)
 
 
+def make_tx(t: TrainConfig, steps_per_epoch: int):
+    """The optimizer of a training config."""
+    return steps.make_optimizer(t.learning_rate, grad_clip=t.grad_clip, weight_decay=t.weight_decay, schedule=t.schedule,
+                                total_steps=t.epochs * steps_per_epoch, warmup_steps=t.warmup_steps)
+
+
+def restore_trained(config: ExperimentConfig, workdir, which: str = "best"):
+    """``(graphdef, state, record)`` of a training run's ``best`` (by validation loss) or
+    ``latest`` checkpoint; ``best`` falls back to ``latest`` if no epoch finished."""
+    t = config.train
+    steps_per_epoch = max(len(SequenceDataset(config.dataset_dir, "train", verify=False)) // t.batch_size, 1)
+    graphdef, state = steps.create_state(config.model, make_tx(t, steps_per_epoch), t.seed)
+    checkpointer = Checkpointer(workdir)
+    try:
+        if which == "best" and checkpointer.best.best_step() is None:
+            which = "latest"
+        state, record = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state), which)
+    finally:
+        checkpointer.close()
+    if resume_key(record["config"]) != config.resume_key():
+        raise ValueError(f"{workdir} holds checkpoints of another config")
+    return graphdef, state, record
+
+
 def save_loss_curve(workdir: pathlib.Path):
     """``loss_curve.png`` from ``metrics.jsonl``: training loss per step, validation loss per epoch."""
     import matplotlib
@@ -179,8 +203,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     steps_per_epoch = len(train_set) // t.batch_size
     if steps_per_epoch == 0:
         raise ValueError(f"the train split has {len(train_set)} sequences, fewer than batch_size {t.batch_size}")
-    tx = steps.make_optimizer(t.learning_rate, grad_clip=t.grad_clip, weight_decay=t.weight_decay, schedule=t.schedule,
-                              total_steps=t.epochs * steps_per_epoch, warmup_steps=t.warmup_steps)
+    tx = make_tx(t, steps_per_epoch)
     graphdef, state = steps.create_state(config.model, tx, t.seed)
     checkpointer = Checkpointer(workdir, max_to_keep=t.keep_checkpoints)
     record = {"config": config.to_json(), "epoch": 0, "batch": 0}

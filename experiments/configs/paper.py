@@ -10,6 +10,7 @@ a GPU machine:
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.models.forecaster import ForecasterConfig
+from dogm_jax.models.ogm import OGMConfig
 from dogm_jax.sim.scene import SimConfig
 from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 
@@ -32,3 +33,8 @@ def data_config() -> BuildConfig:
         network_size=256,
         scenes_per_shard=8,
     )
+
+
+def ogm_model(kind: str) -> OGMConfig:
+    """The baselines at PredRNN v2's published size (4 layers of 128, 5 x 5 kernels, patches of 4)."""
+    return OGMConfig.paper(kind, grid_size=256)

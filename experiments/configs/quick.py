@@ -12,6 +12,7 @@ from dogm_jax.data.build import BuildConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
 from dogm_jax.models.forecaster import ForecasterConfig
+from dogm_jax.models.ogm import OGMConfig
 from dogm_jax.sim.scene import SimConfig
 from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 
@@ -36,3 +37,8 @@ def data_config() -> BuildConfig:
         network_size=64,
         scenes_per_shard=4,
     )
+
+
+def ogm_model(kind: str) -> OGMConfig:
+    """The OGM baselines at the quick size (patches of 4 on the 64 x 64 grid, 2 layers of 32)."""
+    return OGMConfig.quick(kind, grid_size=64)

@@ -1,0 +1,52 @@
+"""The paper's Table II: what the map and the semantics add (DOGM, +Map, +Semantics, +both).
+
+    python -m experiments.ablation --config experiments/configs/quick.py [--train-seconds 300]
+
+Four forecasters, identical but for their inputs, trained and evaluated on the vehicles
+perceived in the input (the dataset's default target) with annotation semantics. Writes
+``<out>/ablation/table2.md`` / ``table2.csv``: IoU at 0.5 and PR-AUC averaged over the five
+future steps (per-step values and the soft-IoU in the CSV).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.eval import evaluate as evaluation
+from experiments import common
+
+VARIANTS = ("dogm", "dogm_map", "dogm_semantics", "ours")
+LABELS = {"dogm": "DOGM", "dogm_map": "DOGM + Map", "dogm_semantics": "DOGM + Semantics", "ours": "DOGM + Map + Semantics"}
+COLUMNS = [("method", "input", ""), ("iou_mean", "IoU@0.5", ".3f"), ("pr_auc_mean", "PR-AUC", ".3f"),
+           ("soft_iou_mean", "soft-IoU", ".3f")]
+
+
+def run(setup: common.Setup, variants=VARIANTS, log=print) -> tuple[list[dict], str]:
+    common.ensure_dataset(setup, log)
+    val = SequenceDataset(setup.base.dataset_dir, "val")
+    rows = []
+    for name in variants:
+        trained = common.train_or_restore(setup, name, log)
+        predict = evaluation.trained_predictor(trained.config.model, trained.graphdef, trained.state, val.network_grid)
+        rows.append(common.evaluate_row(LABELS[name], predict, val, semantic_source="annotations", target="perceived",
+                                        batch_size=setup.base.train.batch_size,
+                                        provenance=common.provenance(setup, trained.checkpoint, val)))
+    title = f"Table II on the simulated world ({setup.name} config, {len(val)} validation sequences)"
+    return rows, common.write_tables(setup.out / "ablation", "table2", rows, COLUMNS, title)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="experiments/configs/quick.py")
+    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
+    parser.add_argument("--train-seconds", type=float, default=None, help="training budget per model")
+    args = parser.parse_args(argv)
+    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    _, markdown = run(setup)
+    print(markdown)
+    print(f"tables in {setup.out / 'ablation'}")
+
+
+if __name__ == "__main__":
+    main()

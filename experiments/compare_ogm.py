@@ -1,0 +1,108 @@
+"""The paper's Table I and Fig. 4: the forecaster against OGM-prediction baselines.
+
+    python -m experiments.compare_ogm --config experiments/configs/quick.py [--train-seconds 300]
+
+Methods (all evaluated on every annotated vehicle, ``target="all"``, as in the paper's
+comparison): persistence and the DOGM filter's forward prediction (not learned); PredRNN v2 and
+TAAConvLSTM (trained OGM -> OGM on the filter's future DOGM, then post-processed into vehicles:
+`dogm_jax.eval.postprocess`); the forecaster with simulated-detector semantics and with
+annotation semantics (trained on all annotated vehicles). Writes into
+``<out>/compare_ogm/``: ``table1.md`` / ``table1.csv`` (soft-IoU over the 2.5 s horizon,
+retention of dynamic and static vehicles at 2.5 s, IoU and PR-AUC; per-step values in the CSV)
+and ``fig4_dynamic_retention.png`` (dynamic retention per future step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+
+from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.eval import evaluate as evaluation
+from experiments import common
+
+METHODS = ("persistence", "filter_forecast", "predrnn", "taa_convlstm", "ours_detector_all", "ours_all")
+LABELS = {
+    "persistence": "Persistence (last DOGM held)",
+    "filter_forecast": "DOGM filter forward prediction",
+    "predrnn": "PredRNN v2",
+    "taa_convlstm": "TAAConvLSTM",
+    "ours_detector_all": "Ours (simulated-detector semantics)",
+    "ours_all": "Ours (annotation semantics)",
+}
+COLUMNS = [
+    ("method", "method", ""),
+    ("soft_iou_mean", "soft-IoU (0.5-2.5 s)", ".3f"),
+    ("retention_dynamic_at_2.5s", "dynamic retained @2.5 s", ".3f"),
+    ("retention_static_at_2.5s", "static retained @2.5 s", ".3f"),
+    ("iou_mean", "IoU@0.5", ".3f"),
+    ("pr_auc_mean", "PR-AUC", ".3f"),
+]
+
+
+def method_row(setup: common.Setup, method: str, val: SequenceDataset, log=print) -> dict:
+    """Evaluate one method of `METHODS` on the validation split (training it first if needed)."""
+    grid, batch_size = val.network_grid, setup.base.train.batch_size
+    semantic_source = "annotations"
+    if method == "persistence":
+        predict, checkpoint = evaluation.persistence_predictor(grid), "none (not learned)"
+    elif method == "filter_forecast":
+        predict = evaluation.filter_forecast_predictor(val, evaluation.build_config_of(val))
+        checkpoint = "none (the dataset's filter, rerun)"
+    else:
+        trained = common.train_or_restore(setup, method, log)
+        predict = evaluation.trained_predictor(trained.config.model, trained.graphdef, trained.state, grid)
+        checkpoint, semantic_source = trained.checkpoint, trained.config.train.semantic_source
+    return common.evaluate_row(LABELS[method], predict, val, semantic_source=semantic_source, target="all",
+                               batch_size=batch_size, provenance=common.provenance(setup, checkpoint, val))
+
+
+def save_retention_figure(path: pathlib.Path, rows: list[dict], title: str):
+    """Fig. 4: the share of dynamic vehicles retained at each future step, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    times = [0.5 * (k + 1) for k in range(len(rows[0]["retention_dynamic"]))]
+    for row in rows:
+        ax.plot(times, [100 * v for v in row["retention_dynamic"]], "o-", label=row["method"])
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel("dynamic vehicles retained (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(setup: common.Setup, methods=METHODS, log=print) -> tuple[list[dict], str]:
+    """Rows and markdown of Table I for ``methods``; writes the tables and Fig. 4."""
+    common.ensure_dataset(setup, log)
+    val = SequenceDataset(setup.base.dataset_dir, "val")
+    rows = [method_row(setup, method, val, log) for method in methods]
+    out = setup.out / "compare_ogm"
+    title = f"Table I on the simulated world ({setup.name} config, {len(val)} validation sequences)"
+    markdown = common.write_tables(out, "table1", rows, COLUMNS, title)
+    save_retention_figure(out / "fig4_dynamic_retention.png", rows, f"Fig. 4 ({setup.name} config, simulated world)")
+    return rows, markdown
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="experiments/configs/quick.py")
+    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
+    parser.add_argument("--train-seconds", type=float, default=None, help="training budget per model")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    args = parser.parse_args(argv)
+    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    _, markdown = run(setup, args.methods)
+    print(markdown)
+    print(f"tables and Fig. 4 in {setup.out / 'compare_ogm'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""The whole pipeline on the simulated world in one command (the README's main job).
+
+    python -m experiments.demo [--config experiments/configs/quick.py] [--train-seconds 240] [--out DIR]
+
+simulate (the built-in traffic world, lidar) -> filter (the DOGM of every sweep) -> dataset
+(sequences of the config: 32 scenes at the quick size) -> train the forecaster and PredRNN v2 ->
+evaluate them with persistence and the filter's own forward prediction (Table I's metrics, Fig. 4)
+-> Fig. 5-like panels -> ``<out>/demo/report.md``, whose path is printed at the end. About 15
+minutes on a 2-core CPU at the defaults. Bigger: ``--train-seconds`` (per model), or
+``--config experiments/configs/paper.py`` (a GPU job); every step is resumable and reuses what
+is already built or trained under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import time
+
+import jax
+
+from experiments import ablation, common, compare_ogm, figures
+
+DEMO_METHODS = ("persistence", "filter_forecast", "predrnn", "ours_all")
+
+
+def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], timings: dict) -> pathlib.Path:
+    out = setup.out / "demo"
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = json.loads((pathlib.Path(setup.base.dataset_dir) / "manifest.json").read_text())
+    relative = lambda p: os.path.relpath(p, out)
+    lines = [
+        "# dogm_jax demo report", "",
+        f"Config `{setup.config_path}` (dataset `{setup.base.dataset_dir}`), run on {platform.node()} "
+        f"({platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, JAX {jax.__version__} on "
+        f"{jax.default_backend()}). Simulated data: these numbers are not comparable with the paper's nuScenes ones.", "",
+        "## Time per stage", "", "| stage | seconds |", "|---|---:|",
+        *[f"| {stage} | {seconds:.0f} |" for stage, seconds in timings.items()], "",
+        "## Dataset", "", "| split | sequences | vehicles perceived | dynamic share | detector IoU / precision |",
+        "|---|---:|---:|---:|---:|",
+        *[f"| {split} | {s['summary']['sequences']} | {s['summary']['vehicles_perceived']} | "
+          f"{s['summary']['dynamic_share_of_perceived']:.2f} | {s['summary']['detector_iou']:.2f} / "
+          f"{s['summary']['detector_precision']:.2f} |" for split, s in manifest["splits"].items()], "",
+        "## Forecasts against OGM baselines", "",
+        "Soft-IoU averaged over t+0.5 ... t+2.5 s; retention: the share of vehicles perceived in the input that "
+        "have some predicted cell (p > 0.1) inside their box at 2.5 s. All annotated vehicles are the target.", "",
+        table,
+        f"![dynamic retention per step]({relative(setup.out / 'compare_ogm' / 'fig4_dynamic_retention.png')})", "",
+        "## Example forecasts", "",
+        *[f"![{path.stem}]({relative(path)})" for path in figure_paths], "",
+        "## Training curves", "",
+        *[f"- {name}: {relative(setup.out / 'models' / name / 'loss_curve.png')}" for name in DEMO_METHODS
+          if (setup.out / "models" / name / "loss_curve.png").is_file()], "",
+        "More: `python -m experiments.compare_ogm` (adds TAAConvLSTM and the detector-semantics model), "
+        f"`python -m experiments.ablation` ({', '.join(ablation.LABELS.values())}).",
+    ]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="experiments/configs/quick.py")
+    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
+    parser.add_argument("--train-seconds", type=float, default=240.0, help="training budget per model (default 240)")
+    args = parser.parse_args(argv)
+    # Reuse compiled programs across runs (a rerun then starts in seconds).
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", str(pathlib.Path("out/jax_cache").absolute()))
+    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    timings, start = {}, time.perf_counter()
+    common.ensure_dataset(setup)
+    timings["simulate + filter + dataset"] = time.perf_counter() - start
+    start = time.perf_counter()
+    _, table = compare_ogm.run(setup, DEMO_METHODS)
+    timings["train (2 models) + evaluate (4 methods)"] = time.perf_counter() - start
+    start = time.perf_counter()
+    figure_paths = figures.run(setup, None, samples=3)
+    timings["figures"] = time.perf_counter() - start
+    path = report(setup, table, figure_paths, timings)
+    print(table)
+    print(f"report: {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,70 @@
+"""Fig. 5-like panels: inputs, ground truth and forecasts (mean and sampled futures) per sequence.
+
+    python -m experiments.figures --config experiments/configs/quick.py [--sequences 0 5] [--samples 3]
+
+Uses the forecaster trained on all annotated vehicles (variant ``ours_all``, shared with
+`experiments.compare_ogm`; trained first if missing). Writes ``<out>/figures/fig5_seq<N>.png``
+for each validation sequence N (see `dogm_jax.viz.save_forecast_figure`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+
+import jax
+import numpy as np
+from flax import nnx
+
+from dogm_jax import viz
+from dogm_jax.data.loader import SequenceDataset, decode
+from dogm_jax.models.forecaster import sample_futures
+from experiments import common
+
+
+def busiest_sequences(val: SequenceDataset, count: int) -> list[int]:
+    """The validation sequences with the most perceived dynamic vehicles (the interesting ones)."""
+    dynamic = [int(np.sum(val.raw(i)["vehicle_dynamic"] & val.raw(i)["vehicle_perceived"])) for i in range(len(val))]
+    return [int(i) for i in np.argsort(dynamic, kind="stable")[::-1][:count]]
+
+
+def run(setup: common.Setup, sequences=None, samples: int = 3, seed: int = 0, log=print) -> list[pathlib.Path]:
+    common.ensure_dataset(setup, log)
+    val = SequenceDataset(setup.base.dataset_dir, "val")
+    trained = common.train_or_restore(setup, "ours_all", log)
+    model = nnx.merge(trained.graphdef, trained.state.params)
+    out = setup.out / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for index in sequences if sequences is not None else busiest_sequences(val, 2):
+        if not 0 <= index < len(val):
+            raise SystemExit(f"--sequences: {index} is not a validation sequence (0 ... {len(val) - 1})")
+        sample = decode(val.raw(index), trained.config.train.semantic_source, trained.config.train.target)
+        x, map_image = sample["x"][None], sample["map"][None]
+        mean = jax.nn.sigmoid(model(x, map_image, mode="mean")["logits"])[0]
+        futures = sample_futures(model, x, map_image, jax.random.key(seed + index), samples)[:, 0]
+        name, first = val.window(index)
+        path = out / f"fig5_seq{index}.png"
+        viz.save_forecast_figure(path, val.network_grid, sample, mean, list(futures),
+                                 title=f"validation sequence {index} ({name}, frames {first}-{first + 9}); model {trained.checkpoint}")
+        paths.append(path)
+    return paths
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="experiments/configs/quick.py")
+    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
+    parser.add_argument("--train-seconds", type=float, default=None, help="training budget if the model is missing")
+    parser.add_argument("--sequences", type=int, nargs="+", default=None, help="default: the two busiest")
+    parser.add_argument("--samples", type=int, default=3, help="sampled futures per sequence")
+    args = parser.parse_args(argv)
+    if args.samples < 0:
+        raise SystemExit("--samples must be >= 0")
+    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    for path in run(setup, args.sequences, args.samples):
+        print(path)
+
+
+if __name__ == "__main__":
+    main()
