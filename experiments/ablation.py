@@ -1,6 +1,6 @@
 """The paper's Table II: what the map and the semantics add (DOGM, +Map, +Semantics, +both).
 
-    python -m experiments.ablation --config experiments/configs/quick.py [--train-seconds 300]
+    python -m experiments.ablation --config experiments/configs/quick.py [--train-seconds 300 | --train-steps 200]
 
 Four forecasters, identical but for their inputs, trained and evaluated on the vehicles
 perceived in the input (the dataset's default target) with annotation semantics. Writes
@@ -10,7 +10,6 @@ future steps (per-step values and the soft-IoU in the CSV).
 
 from __future__ import annotations
 
-import argparse
 
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval import evaluate as evaluation
@@ -37,12 +36,7 @@ def run(setup: common.Setup, variants=VARIANTS, log=print) -> tuple[list[dict], 
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="experiments/configs/quick.py")
-    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
-    parser.add_argument("--train-seconds", type=float, default=None, help="training budget per model")
-    args = parser.parse_args(argv)
-    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    setup = common.setup_from_args(common.experiment_parser(__doc__).parse_args(argv))
     _, markdown = run(setup)
     print(markdown)
     print(f"tables in {setup.out / 'ablation'}")

@@ -10,18 +10,22 @@ restored from its best checkpoint (lowest validation loss).
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import json
+import os
 import pathlib
 import sys
 import time
+
+import jax
 
 from dogm_jax.data.build import build_dataset
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.models.ogm import OGMConfig
-from dogm_jax.train.loop import ExperimentConfig, restore_trained, train
+from dogm_jax.train.loop import ExperimentConfig, restore_trained, resume_key, train
 from experiments.make_dataset import load_config_module
 
 
@@ -56,8 +60,30 @@ class Setup:
         return self.base.data.name
 
 
-def load_setup(config_path: str, out: str | None = None, train_seconds: float | None = None) -> Setup:
-    """Read a config file; ``train_seconds`` replaces every model's training budget."""
+def experiment_parser(doc: str, train_seconds: float | None = None) -> argparse.ArgumentParser:
+    """The options every experiment script takes: --config, --out, --train-seconds, --train-steps."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="experiments/configs/quick.py")
+    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
+    parser.add_argument("--train-seconds", type=float, default=train_seconds,
+                        help=f"training budget per model, seconds (default: {train_seconds or 'the config'})")
+    parser.add_argument("--train-steps", type=int, default=None, help="training budget per model, steps")
+    return parser
+
+
+def setup_from_args(args) -> "Setup":
+    """The `Setup` of parsed `experiment_parser` options; turns on the persistent compilation
+    cache (``out/jax_cache``, unless ``JAX_COMPILATION_CACHE_DIR`` is set) so reruns start fast."""
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", str(pathlib.Path("out/jax_cache").absolute()))
+    return load_setup(args.config, args.out, args.train_seconds, args.train_steps)
+
+
+def load_setup(config_path: str, out: str | None = None, train_seconds: float | None = None,
+               train_steps: int | None = None) -> Setup:
+    """Read a config file; ``train_seconds`` / ``train_steps`` replace every model's training
+    budget (steps: the same for every model whatever the machine's load; seconds: a known
+    run time)."""
     module = load_config_module(config_path)
     base = module.get_config()
     if not isinstance(base, ExperimentConfig):
@@ -68,6 +94,10 @@ def load_setup(config_path: str, out: str | None = None, train_seconds: float | 
         if train_seconds <= 0:
             raise SystemExit(f"--train-seconds must be > 0, got {train_seconds}")
         base = dataclasses.replace(base, train=dataclasses.replace(base.train, max_seconds=float(train_seconds)))
+    if train_steps is not None:
+        if train_steps < 1:
+            raise SystemExit(f"--train-steps must be >= 1, got {train_steps}")
+        base = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=int(train_steps), max_seconds=None))
     return Setup(config_path, base, module.ogm_model, pathlib.Path(out or f"out/experiments/{base.data.name}"))
 
 
@@ -137,13 +167,15 @@ def train_or_restore(setup: Setup, name: str, log=print) -> Trained:
     workdir = setup.out / "models" / name
     marker = workdir / "trained.json"
     done = json.loads(marker.read_text()) if marker.is_file() else None
-    if done is None or done["resume_key"] != config.resume_key():
+    if done is None or resume_key(done["resume_key"]) != config.resume_key():
         if done is not None:
             raise SystemExit(f"{workdir} holds a model of another config; delete it or use another --out")
-        log(f"training {name} (budget {config.train.max_seconds} s) in {workdir} ...")
+        t = config.train
+        log(f"training {name} (budget: {t.epochs} epochs, {t.max_steps} steps, {t.max_seconds} s) in {workdir} ...")
         result = train(config, workdir, log=lambda line: log(f"  [{name}] {line}"))
         marker.write_text(json.dumps({"resume_key": config.resume_key(), "status": result["status"],
-                                      "step": result["step"]}, indent=1))
+                                      "step": result["step"], "max_steps": t.max_steps, "max_seconds": t.max_seconds},
+                                     indent=1))
     graphdef, state, _ = restore_trained(config, workdir, "best")
     return Trained(config, workdir, graphdef, state, int(state.step))
 

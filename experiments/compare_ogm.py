@@ -1,6 +1,6 @@
 """The paper's Table I and Fig. 4: the forecaster against OGM-prediction baselines.
 
-    python -m experiments.compare_ogm --config experiments/configs/quick.py [--train-seconds 300]
+    python -m experiments.compare_ogm --config experiments/configs/quick.py [--train-seconds 300 | --train-steps 200]
 
 Methods (all evaluated on every annotated vehicle, ``target="all"``, as in the paper's
 comparison): persistence and the DOGM filter's forward prediction (not learned); PredRNN v2 and
@@ -14,7 +14,6 @@ and ``fig4_dynamic_retention.png`` (dynamic retention per future step).
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
 from dogm_jax.data.loader import SequenceDataset
@@ -92,13 +91,10 @@ def run(setup: common.Setup, methods=METHODS, log=print) -> tuple[list[dict], st
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="experiments/configs/quick.py")
-    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
-    parser.add_argument("--train-seconds", type=float, default=None, help="training budget per model")
+    parser = common.experiment_parser(__doc__)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     args = parser.parse_args(argv)
-    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    setup = common.setup_from_args(args)
     _, markdown = run(setup, args.methods)
     print(markdown)
     print(f"tables and Fig. 4 in {setup.out / 'compare_ogm'}")

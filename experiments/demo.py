@@ -13,7 +13,6 @@ is already built or trained under ``--out``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import pathlib
@@ -63,15 +62,8 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="experiments/configs/quick.py")
-    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
-    parser.add_argument("--train-seconds", type=float, default=240.0, help="training budget per model (default 240)")
-    args = parser.parse_args(argv)
-    # Reuse compiled programs across runs (a rerun then starts in seconds).
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", str(pathlib.Path("out/jax_cache").absolute()))
-    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    args = common.experiment_parser(__doc__, train_seconds=240.0).parse_args(argv)
+    setup = common.setup_from_args(args)
     timings, start = {}, time.perf_counter()
     common.ensure_dataset(setup)
     timings["simulate + filter + dataset"] = time.perf_counter() - start

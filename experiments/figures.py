@@ -9,7 +9,6 @@ for each validation sequence N (see `dogm_jax.viz.save_forecast_figure`).
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
 import jax
@@ -24,7 +23,8 @@ from experiments import common
 
 def busiest_sequences(val: SequenceDataset, count: int) -> list[int]:
     """The validation sequences with the most perceived dynamic vehicles (the interesting ones)."""
-    dynamic = [int(np.sum(val.raw(i)["vehicle_dynamic"] & val.raw(i)["vehicle_perceived"])) for i in range(len(val))]
+    raws = (val.raw(i) for i in range(len(val)))
+    dynamic = [int(np.sum(raw["vehicle_dynamic"] & raw["vehicle_perceived"])) for raw in raws]
     return [int(i) for i in np.argsort(dynamic, kind="stable")[::-1][:count]]
 
 
@@ -52,16 +52,13 @@ def run(setup: common.Setup, sequences=None, samples: int = 3, seed: int = 0, lo
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="experiments/configs/quick.py")
-    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
-    parser.add_argument("--train-seconds", type=float, default=None, help="training budget if the model is missing")
+    parser = common.experiment_parser(__doc__)
     parser.add_argument("--sequences", type=int, nargs="+", default=None, help="default: the two busiest")
     parser.add_argument("--samples", type=int, default=3, help="sampled futures per sequence")
     args = parser.parse_args(argv)
     if args.samples < 0:
         raise SystemExit("--samples must be >= 0")
-    setup = common.load_setup(args.config, args.out, args.train_seconds)
+    setup = common.setup_from_args(args)
     for path in run(setup, args.sequences, args.samples):
         print(path)
 

@@ -1,7 +1,6 @@
 """The OGM baselines: predictor shapes and learning, persistence, the filter's forward prediction,
 and the evaluation driver on the tiny dataset."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

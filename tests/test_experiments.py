@@ -4,7 +4,6 @@ demo report are written, with provenance, and trained models are reused, not ret
 import csv
 import json
 
-import numpy as np
 import pytest
 
 from conftest import TINY
@@ -70,6 +69,10 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     assert common.variant(setup, "dogm").model.use_map is False
     assert common.variant(setup, "predrnn").model.grid_size == setup.base.model.grid_size
     assert common.variant(setup, "ours_detector_all").train.semantic_source == "detector"
+    by_steps = common.load_setup("experiments/configs/quick.py", train_steps=50)
+    assert by_steps.base.train.max_steps == 50 and by_steps.base.train.max_seconds is None
+    with pytest.raises(SystemExit, match="train-steps"):
+        common.load_setup("experiments/configs/quick.py", train_steps=0)
     with pytest.raises(SystemExit, match="train-seconds"):
         common.load_setup("experiments/configs/quick.py", train_seconds=0)
     with pytest.raises(SystemExit, match="not found"):

@@ -105,7 +105,8 @@ def test_forecast_moves_the_dynamic_mass_at_its_velocity_and_keeps_static_mass(s
     world = box_world((8.0, -2.0, 0.0, 4.5, 1.9, 1.6, 5.0, 0.0), (12.0, 5.0, 0.0, 4.5, 1.9, 1.6, 0.0, 0.0))
     seq = simulate_small(world, 10)
     final, _ = run_scene(small_params, seq)
-    images = np.asarray(forecast(final, small_params, jax.random.key(3), dt=0.5, num_steps=2))
+    images = np.asarray(forecast(final, small_params, dt=0.5, num_steps=2))
+    noisy = np.asarray(forecast(final, small_params, dt=0.5, num_steps=2, key=jax.random.key(3)))
     assert images.shape == (2,) + small_params.grid.shape + (3,)
     x, y = (np.asarray(a) for a in small_params.grid.cell_centers())
     lane = np.abs(y + 2.0) < 2.0
@@ -118,6 +119,7 @@ def test_forecast_moves_the_dynamic_mass_at_its_velocity_and_keeps_static_mass(s
     later = dynamic_centroid_x(images[1, ..., 1])
     print(f"dynamic mass centroid x: {now:.2f} m now, {later:.2f} m forecast at +1 s")
     assert abs((later - now) - 5.0) < 1.0
+    assert abs((dynamic_centroid_x(noisy[1, ..., 1]) - now) - 5.0) < 1.0  # process noise spreads, does not shift
     parked = np.asarray(geometry.box_masks(small_params.grid, jnp.asarray(seq.boxes[-1][1:2, :5]))[0])
     assert np.sum(images[1, ..., 2][parked]) > 0.9 * np.sum(np.asarray(final.static)[parked])
     # Without measurements nothing is born: the dynamic mass does not grow.

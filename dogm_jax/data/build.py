@@ -49,7 +49,13 @@ import numpy as np
 
 from dogm_jax import geometry
 from dogm_jax.data import raster, semantics
-from dogm_jax.data.frames import boxes_to_frame, filter_input, points_to_frame, world_to_frame
+from dogm_jax.data.frames import (
+    boxes_to_frame,
+    filter_input,
+    points_to_frame,
+    world_to_frame,
+)
+from dogm_jax.data.nuscenes import NuScenesConfig, NuScenesSource, split_scene_names
 from dogm_jax.data.semantics import DetectorConfig
 from dogm_jax.data.source import OBJECT_CLASSES, Scene, SceneSource
 from dogm_jax.filter import FilterParams, FilterState, init, run
@@ -76,15 +82,18 @@ FIELDS = {
     "vehicle_dynamic": ("uint8", "0/1 moving at the present frame"),
 }
 SEMANTIC_SOURCES = ("annotations", "detector")
+SOURCES = ("sim", "nuscenes")
 
 
 @dataclasses.dataclass(frozen=True)
 class BuildConfig:
     """Everything that determines a dataset (stored in its manifest).
 
-    source: "sim" (the built-in simulator; the nuScenes reader comes with its own issue).
+    source: "sim" (the built-in simulator) or "nuscenes" (`dogm_jax.data.nuscenes`).
     sim / num_train_scenes / num_val_scenes / seed: the simulated source; the first
       ``num_train_scenes`` scenes are the train split, the next ``num_val_scenes`` val.
+    nuscenes: where the nuScenes source is and which splits it uses (its splits decide the
+      scenes; ``num_train_scenes`` / ``num_val_scenes`` apply to the simulator only).
     filter: the DOGM filter (its grid is every sequence's grid frame layout).
     warmup_frames, input_frames, target_step_frames, num_targets, window_stride_frames: the
       window shape in frames of 0.1 s (paper: 10 input frames, targets every 5 frames, 6 targets,
@@ -102,6 +111,7 @@ class BuildConfig:
     name: str = "quick"
     source: str = "sim"
     sim: SimConfig = SimConfig()
+    nuscenes: NuScenesConfig = NuScenesConfig()
     num_train_scenes: int = 8
     num_val_scenes: int = 2
     seed: int = 0
@@ -121,8 +131,11 @@ class BuildConfig:
     filter_batch: int = 0
 
     def __post_init__(self):
-        if self.source != "sim":
-            raise ValueError(f"BuildConfig.source must be 'sim' (the only source in this version), got {self.source!r}")
+        if self.source not in SOURCES:
+            raise ValueError(f"BuildConfig.source must be one of {SOURCES}, got {self.source!r}")
+        if self.source == "nuscenes" and not self.nuscenes.dataroot:
+            raise ValueError("BuildConfig.source is 'nuscenes' but nuscenes.dataroot is empty: set it to the folder "
+                             "that holds v1.0-*/, samples/, sweeps/ and maps/")
         for name in ("num_train_scenes", "num_val_scenes", "warmup_frames"):
             if getattr(self, name) < 0:
                 raise ValueError(f"BuildConfig.{name} must be >= 0")
@@ -140,7 +153,7 @@ class BuildConfig:
         if unknown:
             raise ValueError(f"BuildConfig.other_categories has unknown classes {sorted(unknown)}; use {OBJECT_CLASSES}")
         self.network_grid  # validates the network size against the grid
-        if self.window_frames > self.sim.num_frames:
+        if self.source == "sim" and self.window_frames > self.sim.num_frames:
             raise ValueError(f"BuildConfig: a window needs {self.window_frames} frames but sim scenes have "
                              f"{self.sim.num_frames}; lengthen sim.duration_s")
 
@@ -165,7 +178,8 @@ class BuildConfig:
 
 
 def config_from_json(data: dict) -> BuildConfig:
-    """The `BuildConfig` of ``json.loads(config.to_json())`` (as stored in a manifest)."""
+    """The `BuildConfig` of ``json.loads(config.to_json())`` (as stored in a manifest). Fields
+    missing from ``data`` (added to `BuildConfig` after it was written) take their defaults."""
     return _dataclass_from_json(BuildConfig, data)
 
 
@@ -384,7 +398,11 @@ def window_key_and_rng(config: BuildConfig, scene_index: int, window_index: int)
 
 
 def make_source(config: BuildConfig) -> SceneSource:
-    """The scene source the config names, with its scenes in split order (train, then val)."""
+    """The scene source the config names (the simulator: its scenes in split order, train then val;
+    nuScenes: every scene of the version)."""
+    if config.source == "nuscenes":
+        n = config.nuscenes
+        return NuScenesSource(n.dataroot, n.version, "all", n.splits_file or None, n.cache_dir or None)
     from dogm_jax.sim.scene import SimSource
 
     return SimSource(config.num_train_scenes + config.num_val_scenes, config.seed, config.sim)
@@ -393,6 +411,10 @@ def make_source(config: BuildConfig) -> SceneSource:
 def split_scenes(config: BuildConfig, source: SceneSource) -> dict[str, list[str]]:
     """Train / val scene names (splits are by scene, never by window)."""
     names = list(source.scene_names())
+    if config.source == "nuscenes":
+        n = config.nuscenes
+        return {split: split_scene_names(name, names, n.splits_file or None)
+                for split, name in (("train", n.train_split), ("val", n.val_split))}
     return {"train": names[: config.num_train_scenes],
             "val": names[config.num_train_scenes : config.num_train_scenes + config.num_val_scenes]}
 
@@ -456,7 +478,7 @@ def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = p
     manifest_path = root / "manifest.json"
     if manifest_path.exists():
         existing = json.loads(manifest_path.read_text())
-        if existing.get("config") != json.loads(config.to_json()):
+        if config_from_json(existing.get("config", {})) != config:  # (fields added since take their defaults)
             raise ValueError(f"{root} holds a dataset built with another config; use a new folder or delete {root}")
     for stale in root.glob("*/.tmp-*"):  # half-written shards of a killed build
         shutil.rmtree(stale)

@@ -98,8 +98,7 @@ def filter_forecast_predictor(dataset: SequenceDataset, config: build.BuildConfi
         present = build.filter_window(scene, first, config, key).present
         present_index = first + config.input_frames - 1
         dt = scene.frames[present_index + config.target_step_frames].timestamp_s - scene.frames[present_index].timestamp_s
-        images = forecast(present, config.filter, jax.random.fold_in(key, 1), dt=float(dt),
-                          num_steps=config.num_targets - 1, age=age)
+        images = forecast(present, config.filter, dt=float(dt), num_steps=config.num_targets - 1, age=age)
         return raster.area_resize(np.asarray(images), size)
 
     def predict(batch):

@@ -409,30 +409,38 @@ def velocity_field(state: FilterState, params: FilterParams):
     return mean, cov
 
 
-def forecast(state: FilterState, params: FilterParams, key, dt: float, num_steps: int, *, age: bool = False):
+def forecast(state: FilterState, params: FilterParams, dt: float, num_steps: int, *, key=None, age: bool = False):
     """The filter's own forward prediction: `predict` steps without measurements.
 
-    Particles move at constant velocity (with the process noise) and carry the dynamic mass; the
-    free and static masses stay. By default nothing is aged: ageing models how stale unobserved
-    evidence gets, and with it a 2.5 s forecast would mostly fade into unknown
-    (``age=True`` keeps it, for the filter's exact prediction model).
+    Particles move at constant velocity and carry the dynamic mass; the free and static masses
+    stay. The forecast spreads as far as the particles' velocities disagree (a cell's velocity
+    distribution, not only its mean, moves on). By default there is no process noise (``key``
+    draws it, as `predict` would) and nothing is aged: ageing models how stale unobserved
+    evidence gets, and with it a 2.5 s forecast would mostly fade into unknown (``age=True``
+    keeps it, for the filter's exact prediction model).
 
     Args:
       state: the `FilterState` at the present time; dt: seconds per forecast step (static);
-      num_steps: static.
+      num_steps: static; key: optional PRNG key for the process noise.
     Returns:
       ``(num_steps, H, W, 3)`` `dogm_image` at ``dt, 2 dt, ...``.
     """
     if not age:
         params = dataclasses.replace(params, ageing_time_constant_s=1e30)  # exp(-dt / tau) = 1
-    return _forecast(state, params, key, dt, num_steps)
+    if key is None:
+        # Zero noise, and dummy keys (unused: `_forecast` draws only when noise is on).
+        return _forecast(state, params, jax.random.key(0), dt, num_steps, with_noise=False)
+    return _forecast(state, params, key, dt, num_steps, with_noise=True)
 
 
-@functools.partial(jax.jit, static_argnames=("dt", "num_steps"))
-def _forecast(state: FilterState, params: FilterParams, key, dt: float, num_steps: int):
+@functools.partial(jax.jit, static_argnames=("dt", "num_steps", "with_noise"))
+def _forecast(state: FilterState, params: FilterParams, key, dt: float, num_steps: int, with_noise: bool):
     def body(carry, k):
-        pred = predict(carry, jnp.float32(dt), draw_step_noise(k, params), params)
-        # Particle weights capped as the cell's D (what `update` would do with a vacuous measurement).
+        noise = draw_step_noise(k, params)
+        if not with_noise:
+            noise = noise._replace(position=jnp.zeros_like(noise.position), velocity=jnp.zeros_like(noise.velocity))
+        pred = predict(carry, jnp.float32(dt), noise, params)
+        # Particle weights capped as the cell's D (what `update` does with a vacuous measurement).
         particles = pred.particles._replace(weight=pred.particles.weight * pred.cap.reshape(-1)[pred.cell])
         new = FilterState(pred.free, pred.static, pred.dynamic, pred.unknown, particles)
         return new, dogm_image(new)

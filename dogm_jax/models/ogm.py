@@ -131,7 +131,8 @@ class TAAConvLSTMCell(nnx.Module):
     """ConvLSTM whose h-path adds multi-head attention over the last hidden states.
 
     Queries come from every position of ``h_{t-1}``; keys and values from every position of the
-    hidden states in ``memory`` ``(B, window, h, w, C)`` (zeros before there are enough, masked).
+    hidden states in ``memory`` (a list of up to ``attention_window`` ``(B, h, w, C)`` arrays;
+    empty at the first step, when the read is zero).
     """
 
     def __init__(self, in_ch: int, hidden: int, kernel: int, heads: int, *, rngs: nnx.Rngs):
@@ -140,24 +141,22 @@ class TAAConvLSTMCell(nnx.Module):
         self.qkv = nnx.Conv(hidden, 3 * hidden, (1, 1), use_bias=False, rngs=rngs)
         self.attention_out = nnx.Conv(hidden, 4 * hidden, (1, 1), use_bias=False, rngs=rngs)
 
-    def attend(self, h, memory, valid):
-        """``(B, h, w, C)`` attention read of ``memory`` for the queries of ``h``; valid ``(window,)``."""
+    def attend(self, h, memory: list):
+        """``(B, h, w, C)`` attention read of ``memory`` for the queries of ``h``."""
+        if not memory:
+            return jnp.zeros_like(h)
         b, height, width, c = h.shape
         d = c // self.heads
         q = jnp.split(self.qkv(h), 3, axis=-1)[0].reshape(b, height * width, self.heads, d)
-        _, k, v = jnp.split(self.qkv(memory.reshape((-1,) + memory.shape[2:])), 3, axis=-1)
-        window = memory.shape[1]
-        k = k.reshape(b, window * height * width, self.heads, d)
-        v = v.reshape(b, window * height * width, self.heads, d)
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / jnp.sqrt(jnp.float32(d))
-        key_valid = jnp.repeat(valid, height * width)
-        logits = jnp.where(key_valid[None, None, None, :], logits, -1e9)
-        read = jnp.einsum("bhqk,bkhd->bqhd", jax.nn.softmax(logits, axis=-1), v)
-        return read.reshape(b, height, width, c)
+        _, k, v = jnp.split(self.qkv(jnp.concatenate(memory, axis=1)), 3, axis=-1)  # past states side by side
+        k = k.reshape(b, len(memory) * height * width, self.heads, d)
+        v = v.reshape(b, len(memory) * height * width, self.heads, d)
+        weights = jax.nn.softmax(jnp.einsum("bqhd,bkhd->bhqk", q, k) / jnp.sqrt(jnp.float32(d)), axis=-1)
+        return jnp.einsum("bhqk,bkhd->bqhd", weights, v).reshape(b, height, width, c)
 
-    def __call__(self, x, h, c, memory, valid):
+    def __call__(self, x, h, c, memory: list):
         """Returns ``(h, c)``."""
-        gates = self.gates(jnp.concatenate([x, h], -1)) + self.attention_out(self.attend(h, memory, valid))
+        gates = self.gates(jnp.concatenate([x, h], -1)) + self.attention_out(self.attend(h, memory))
         i, f, g, o = jnp.split(gates, 4, axis=-1)
         c = jax.nn.sigmoid(f + 1.0) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
         return jax.nn.sigmoid(o) * jnp.tanh(c), c
@@ -198,10 +197,8 @@ class OGMPredictor(nnx.Module):
                     h[layer], cell_c[layer], m, d = cell(x, h[layer], cell_c[layer], m)
                     decoupling.append(d)
                 else:
-                    past = history[layer][-c.attention_window:]
-                    valid = jnp.arange(c.attention_window) < len(past)
-                    memory = jnp.stack(past + [zeros] * (c.attention_window - len(past)), axis=1)
-                    h[layer], cell_c[layer] = cell(x, h[layer], cell_c[layer], memory, valid)
+                    memory = history[layer][-c.attention_window:]
+                    h[layer], cell_c[layer] = cell(x, h[layer], cell_c[layer], memory)
                     history[layer].append(h[layer])
                 x = h[layer]
             if t + 1 >= c.input_frames:

@@ -13,7 +13,6 @@ last good checkpoint.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import pathlib
@@ -22,7 +21,7 @@ import time
 
 import jax
 
-from dogm_jax.data.build import BuildConfig
+from dogm_jax.data.build import BuildConfig, config_from_json
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.models import ModelConfig
@@ -101,7 +100,10 @@ _BOOKKEEPING = ("max_steps", "max_seconds", "log_every_steps", "checkpoint_every
 def resume_key(config_json: dict) -> dict:
     """An `ExperimentConfig.to_json` without the run budget and bookkeeping (max_steps,
     max_seconds, logging and checkpoint cadence): what a resumed run must share."""
-    return dict(config_json, train={k: v for k, v in config_json["train"].items() if k not in _BOOKKEEPING})
+    # The data part goes through `config_from_json`, so a checkpoint written before a BuildConfig
+    # field was added still matches (the field takes its default).
+    data = json.loads(config_from_json(config_json["data"]).to_json())
+    return dict(config_json, data=data, train={k: v for k, v in config_json["train"].items() if k not in _BOOKKEEPING})
 
 
 class NonFiniteLossError(RuntimeError):
