@@ -144,7 +144,9 @@ def test_clear_errors_for_missing_pieces(tiny_nuscenes, tmp_path):
         nuscenes.NuScenesSource(tmp_path / "nowhere", VERSION, cache_dir=tmp_path)
     with pytest.raises(nuscenes.NuScenesError, match=r"no version folder .*v1.0-trainval.*v1.0-mini"):
         nuscenes.NuScenesSource(root, "v1.0-trainval", cache_dir=tmp_path)
-    with pytest.raises(nuscenes.NuScenesError, match="official scene lists|unknown split"):
+    # The official val list: from nuscenes-devkit if importable (it names 150 scenes the tiny
+    # dataset lacks), else an error saying where to get it.
+    with pytest.raises(nuscenes.NuScenesError, match="official scene lists|150 scenes this version does not have"):
         nuscenes.split_scene_names("val", ["scene-0061"])
     splits = tmp_path / "splits.json"
     splits.write_text(json.dumps({"val": ["scene-0103"], "bad": ["scene-0001"]}))
