@@ -6,12 +6,12 @@ import jax
 import numpy as np
 import pytest
 
-from dogm_jax.data.build import BuildConfig, build_dataset
+from dogm_jax.data.build import build_dataset
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
 from dogm_jax.sim import synthetic
 from dogm_jax.sim.lidar import LidarSpec
-from dogm_jax.sim.scene import SimConfig
+from experiments.configs import notebook
 
 # Identical programs compiled by several tests (each builds its own jitted step) are compiled
 # once per session: XLA's CPU compile of a train step takes ~10 s.
@@ -54,21 +54,9 @@ def box_world(*boxes):
     return synthetic.BoxWorld(arr[:, :6], arr[:, 6:8])
 
 
-# A dataset small enough to build in seconds: 3 short scenes (one window each), a 0.5 m filter
-# grid, a 32 x 32 network grid.
-TINY = BuildConfig(
-    name="tiny",
-    sim=SimConfig(scene_types=("urban", "intersection"), duration_s=4.0,
-                  lidar=LidarSpec(num_rings=16, num_azimuth=500)),
-    num_train_scenes=2,
-    num_val_scenes=1,
-    seed=7,
-    filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.5), num_particles=2**13,
-                        num_birth_particles=2**11, num_azimuth_bins=360),
-    warmup_frames=5,
-    network_size=32,
-    scenes_per_shard=1,
-)
+# A dataset small enough to build in seconds (the notebooks' tiny size): 3 short scenes (one
+# window each), a 0.5 m filter grid, a 32 x 32 network grid.
+TINY = notebook.get_config("tiny").data
 
 
 @pytest.fixture(scope="session")

@@ -18,14 +18,14 @@ import pytest
 from flax import nnx
 
 from conftest import TINY
+from experiments.configs import notebook
 from dogm_jax.models import layers
 from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
 from dogm_jax.train import losses, step as steps
 from dogm_jax.train.checkpoint import Checkpointer
 from dogm_jax.train.loop import ExperimentConfig, NonFiniteLossError, TrainConfig, train
 
-TINY_MODEL = ForecasterConfig.quick(grid_size=32, encoder_widths=(8, 16), lstm_channels=16, num_lstm=2, latent_dim=8,
-                                    gru_layers=1, bottlenecks_per_gru=1, distribution_downsample=1)
+TINY_MODEL = notebook.get_config("tiny").model
 
 
 def random_batch(rng, batch=2, size=32, density=0.1):

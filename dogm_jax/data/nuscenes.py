@@ -174,6 +174,8 @@ def arcline_points(path: dict, step_m: float = 0.5) -> tuple[np.ndarray, np.ndar
 
 @dataclasses.dataclass(frozen=True)
 class SweepRecord:
+    """One LIDAR_TOP sample_data record (keyframe or sweep) with its composed poses."""
+
     timestamp_us: int
     filename: str
     sensor_pose: np.ndarray  # (4, 4) lidar -> global
@@ -182,6 +184,8 @@ class SweepRecord:
 
 @dataclasses.dataclass(frozen=True)
 class BoxRecord:
+    """One mapped annotation at a keyframe (global frame; metres, radians, m/s)."""
+
     instance: int  # instance index (stable over the version)
     kind: str  # "vehicle" or "object"
     category: str  # the dogm_jax class

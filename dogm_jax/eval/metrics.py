@@ -47,6 +47,7 @@ def thresholds() -> np.ndarray:
 
 
 def empty_counts(num_steps: int) -> OccupancyCounts:
+    """Zero counts for ``num_steps`` future steps (start of a `update_counts` stream)."""
     z = jnp.zeros((num_steps,), jnp.float32)
     zt = jnp.zeros((num_steps, NUM_THRESHOLDS), jnp.float32)
     return OccupancyCounts(z, z, zt, zt, z)
@@ -116,6 +117,7 @@ class RetentionCounts(NamedTuple):
 
 
 def empty_retention(num_steps: int) -> RetentionCounts:
+    """Zero vehicle counts ``(2, num_steps)`` (start of a `update_retention` stream)."""
     z = jnp.zeros((2, num_steps), jnp.float32)
     return RetentionCounts(z, z)
 

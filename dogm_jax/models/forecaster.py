@@ -156,6 +156,7 @@ class Forecaster(nnx.Module):
         return jnp.stack([present_state] + inputs, axis=1)
 
     def decode(self, states):
+        """Logits ``(B, T, H, W, 1)`` from states ``(B, T, h, w, C)`` (time folded into the batch)."""
         b, t = states.shape[:2]
         logits = self.decoder(states.reshape((b * t,) + states.shape[2:]))
         return logits.reshape((b, t) + logits.shape[1:])

@@ -75,6 +75,7 @@ class OGMConfig:
 
     @classmethod
     def quick(cls, kind: str, **changes) -> "OGMConfig":
+        """A CPU size: 64 x 64 grids, 2 layers of 32, 3 x 3 kernels."""
         return dataclasses.replace(cls(kind=kind, grid_size=64, hidden=32, num_layers=2, kernel=3), **changes)
 
 

@@ -16,6 +16,8 @@ import orbax.checkpoint as ocp
 
 
 class Checkpointer:
+    """The two orbax managers of a work directory (see the module docstring); close() when done."""
+
     def __init__(self, workdir, max_to_keep: int = 3, best_metric: str = "val_loss", best_mode: str = "min"):
         root = pathlib.Path(workdir).absolute() / "checkpoints"
         self.best_metric = best_metric

@@ -48,6 +48,8 @@ class TrainState(NamedTuple):
 
 
 class LossConfig(NamedTuple):
+    """The loss weights: BCE positive weight, lambda_b and lambda_k (the paper's 5, 1, 0.005)."""
+
     pos_weight: float = 5.0
     lambda_bce: float = 1.0
     lambda_kl: float = 0.005
@@ -158,6 +160,7 @@ def sharded_train_step(graphdef, tx, latent_dim: int, mesh: Mesh, loss_config: L
 
 
 def replicate(tree, mesh: Mesh):
+    """Put a pytree (the `TrainState`) on every device of the mesh."""
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
 

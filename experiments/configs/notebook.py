@@ -1,0 +1,48 @@
+"""The research notebooks' experiment, at three sizes (``notebooks/*.ipynb`` read it).
+
+    from experiments.configs.notebook import get_config
+    config = get_config("small")       # "tiny" (what the test suite runs), "small", "large"
+
+tiny: 3 short scenes, a 0.5 m filter grid, a 32 x 32 network grid, a tiny model, a few steps;
+seconds. small: 12 scenes of 8 s (about 24 sequences), the quick config's grids and model, 3
+minutes of training; a few minutes on a laptop CPU. large: the quick config (32 scenes) with 10
+minutes of training. The datasets and runs go to ``out/notebooks/<size>/``.
+"""
+
+import dataclasses
+
+from dogm_jax.data.build import BuildConfig
+from dogm_jax.filter import FilterParams
+from dogm_jax.grid import GridSpec
+from dogm_jax.models.forecaster import ForecasterConfig
+from dogm_jax.sim.lidar import LidarSpec
+from dogm_jax.sim.scene import SimConfig
+from dogm_jax.train.loop import ExperimentConfig, TrainConfig
+from experiments.configs import quick
+
+SIZES = ("tiny", "small", "large")
+
+
+def get_config(size: str = "small", root: str = "out/notebooks") -> ExperimentConfig:
+    if size not in SIZES:
+        raise ValueError(f"size must be one of {SIZES}, got {size!r}")
+    dataset_dir = f"{root}/{size}/dataset"
+    if size == "tiny":
+        data = BuildConfig(
+            name="notebook-tiny",
+            sim=SimConfig(scene_types=("urban", "intersection"), duration_s=4.0, lidar=LidarSpec(num_rings=16, num_azimuth=500)),
+            num_train_scenes=2, num_val_scenes=1, seed=7,
+            filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.5), num_particles=2**13,
+                                num_birth_particles=2**11, num_azimuth_bins=360),
+            warmup_frames=5, network_size=32, scenes_per_shard=1)
+        model = ForecasterConfig.quick(grid_size=32, encoder_widths=(8, 16), lstm_channels=16, num_lstm=2, latent_dim=8,
+                                       gru_layers=1, bottlenecks_per_gru=1, distribution_downsample=1)
+        train = TrainConfig(batch_size=2, epochs=2, learning_rate=1e-3, log_every_steps=1, checkpoint_every_steps=100)
+        return ExperimentConfig(data=data, model=model, train=train, dataset_dir=dataset_dir)
+    base = quick.get_config()
+    if size == "small":
+        data = dataclasses.replace(base.data, name="notebook-small", num_train_scenes=9, num_val_scenes=3, scenes_per_shard=3)
+        train = dataclasses.replace(base.train, max_seconds=180.0)
+    else:
+        data, train = base.data, base.train
+    return dataclasses.replace(base, data=data, train=train, dataset_dir=dataset_dir)
