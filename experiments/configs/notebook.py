@@ -4,9 +4,10 @@
     config = get_config("small")       # "tiny" (what the test suite runs), "small", "large"
 
 tiny: 3 short scenes, a 0.5 m filter grid, a 32 x 32 network grid, a tiny model, a few steps;
-seconds. small: 12 scenes of 8 s (about 24 sequences), the quick config's grids and model, 3
-minutes of training; a few minutes on a laptop CPU. large: the quick config (32 scenes) with 10
-minutes of training. The datasets and runs go to ``out/notebooks/<size>/``.
+seconds; its dataset and runs go to ``<root>/tiny/``. small: the quick config's dataset (shared
+with `experiments.demo` at ``out/datasets/quick``: built once, about 3 minutes) and model, 3
+minutes of training; large: the same with the quick config's 10 minutes of training. Their
+runs go to ``<root>/<size>/``.
 """
 
 import dataclasses
@@ -40,9 +41,4 @@ def get_config(size: str = "small", root: str = "out/notebooks") -> ExperimentCo
         train = TrainConfig(batch_size=2, epochs=2, learning_rate=1e-3, log_every_steps=1, checkpoint_every_steps=100)
         return ExperimentConfig(data=data, model=model, train=train, dataset_dir=dataset_dir)
     base = quick.get_config()
-    if size == "small":
-        data = dataclasses.replace(base.data, name="notebook-small", num_train_scenes=9, num_val_scenes=3, scenes_per_shard=3)
-        train = dataclasses.replace(base.train, max_seconds=180.0)
-    else:
-        data, train = base.data, base.train
-    return dataclasses.replace(base, data=data, train=train, dataset_dir=dataset_dir)
+    return base if size == "large" else dataclasses.replace(base, train=dataclasses.replace(base.train, max_seconds=180.0))
