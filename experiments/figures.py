@@ -23,8 +23,8 @@ from experiments import common
 
 def busiest_sequences(val: SequenceDataset, count: int) -> list[int]:
     """The validation sequences with the most perceived dynamic vehicles (the interesting ones)."""
-    raws = (val.raw(i) for i in range(len(val)))
-    dynamic = [int(np.sum(raw["vehicle_dynamic"] & raw["vehicle_perceived"])) for raw in raws]
+    flags = (val.raw(i, fields=("vehicle_dynamic", "vehicle_perceived")) for i in range(len(val)))
+    dynamic = [int(np.sum(f["vehicle_dynamic"] & f["vehicle_perceived"])) for f in flags]
     return [int(i) for i in np.argsort(dynamic, kind="stable")[::-1][:count]]
 
 

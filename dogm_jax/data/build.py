@@ -249,30 +249,34 @@ class FilteredWindow(NamedTuple):
 
     to_grid: np.ndarray  # (4, 4) world -> grid frame transform
     inputs: np.ndarray  # (input_frames, H, W, 3) DOGM images of the input frames
-    future: np.ndarray  # (num_targets - 1, H, W, 3) DOGM images at the future target times
+    future: np.ndarray | None  # (num_targets - 1, H, W, 3) DOGM images at the future target times
     present: FilterState  # the filter state at the last input frame (for `dogm_jax.filter.forecast`)
 
 
-def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys) -> list[FilteredWindow]:
+def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys, with_future: bool = True) -> list[FilteredWindow]:
     """Run the filter over windows of a scene, each in its own grid frame.
 
     One window runs as the jitted `run` (a `lax.scan` over its frames); several run together as
     ``jax.vmap(run)`` over a batch (what a GPU wants; on a 2-core CPU a batch is slower per
     window, so CPU builds use batches of one, see `BuildConfig.filter_batch`).
 
+    ``with_future=False`` stops at the present (``future`` is None): for the filter's own forecast
+    from `FilteredWindow.present`, without filtering (or reading) the future frames.
+
     Returns:
       A `FilteredWindow` per window.
     """
     params = config.filter
+    n_in = config.warmup_frames + config.input_frames
+    span = config.window_frames if with_future else n_in
     origins = [scene.frames[first].ego_pose for first in firsts]
-    windows = [scene.frames[first - config.warmup_frames : first - config.warmup_frames + config.window_frames] for first in firsts]
+    windows = [scene.frames[first - config.warmup_frames : first - config.warmup_frames + span] for first in firsts]
     for first, frames in zip(firsts, windows):
-        if first < config.warmup_frames or len(frames) != config.window_frames:
+        if first < config.warmup_frames or len(frames) != span:
             raise ValueError(f"scene {scene.name!r}: a window at frame {first} needs frames {first - config.warmup_frames} "
                              f"... {first - config.warmup_frames + config.window_frames - 1}, the scene has {len(scene.frames)}")
     num_points = max(len(f.points) for frames in windows for f in frames)
     seqs = [filter_input(frames, origin, num_points) for frames, origin in zip(windows, origins)]
-    n_in = config.warmup_frames + config.input_frames
     split_keys = [jax.random.split(key) for key in keys]
     future_index = np.arange(1, config.num_targets) * config.target_step_frames - 1
 
@@ -284,23 +288,26 @@ def filter_windows(scene: Scene, firsts: list[int], config: BuildConfig, keys) -
     batched = len(firsts) > 1
     stack = (lambda xs: np.stack(xs)) if batched else (lambda xs: xs[0])
     inputs_in = tuple(stack([getattr(q, f)[:n_in] for q in seqs]) for f in ("points", "mask", "sensor_poses", "dts"))
-    inputs_future = tuple(stack([getattr(q, f)[n_in:] for q in seqs]) for f in ("points", "mask", "sensor_poses", "dts"))
     state0 = init(params)
     if batched:
         state0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(firsts),) + a.shape), state0)
     keys_in, keys_future = (jnp.stack([k[i] for k in split_keys]) if batched else split_keys[0][i] for i in (0, 1))
     state, out_in = segment(state0, inputs_in, keys_in, batched)
-    _, out_future = segment(state, inputs_future, keys_future, batched)
     images_in = np.asarray(out_in.image).reshape((len(firsts), n_in) + params.grid.shape + (3,))
-    images_future = np.asarray(out_future.image).reshape((len(firsts), -1) + params.grid.shape + (3,))
+    future = [None] * len(firsts)
+    if with_future:
+        inputs_future = tuple(stack([getattr(q, f)[n_in:] for q in seqs]) for f in ("points", "mask", "sensor_poses", "dts"))
+        _, out_future = segment(state, inputs_future, keys_future, batched)
+        images_future = np.asarray(out_future.image).reshape((len(firsts), -1) + params.grid.shape + (3,))
+        future = [images_future[b, future_index] for b in range(len(firsts))]
     present = lambda b: jax.tree_util.tree_map(lambda a: a[b], state) if batched else state
-    return [FilteredWindow(world_to_frame(origin), images_in[b, config.warmup_frames:], images_future[b, future_index], present(b))
+    return [FilteredWindow(world_to_frame(origin), images_in[b, config.warmup_frames:], future[b], present(b))
             for b, origin in enumerate(origins)]
 
 
-def filter_window(scene: Scene, first: int, config: BuildConfig, key) -> FilteredWindow:
+def filter_window(scene: Scene, first: int, config: BuildConfig, key, with_future: bool = True) -> FilteredWindow:
     """`filter_windows` for one window (no batching)."""
-    return filter_windows(scene, [first], config, [key])[0]
+    return filter_windows(scene, [first], config, [key], with_future)[0]
 
 
 def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.random.Generator, filtered=None):

@@ -61,6 +61,7 @@ class SequenceDataset:
         self.shards = self.manifest["splits"][split]["shards"]
         self._offsets = np.cumsum([0] + [s["count"] for s in self.shards])
         self._open: dict[int, dict[str, np.ndarray]] = {}
+        self._window_lists: dict[int, list] = {}
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -107,26 +108,36 @@ class SequenceDataset:
                                    f"{_rebuild_hint(self.root)}")
         return arrays
 
-    def raw(self, index: int) -> dict[str, np.ndarray]:
-        """Sequence ``index`` as stored (uint8 encodings, see `dogm_jax.data.build.FIELDS`)."""
+    def _locate(self, index: int) -> tuple[int, int]:
+        """``(shard, position in the shard)`` of sequence ``index``."""
         if not 0 <= index < len(self):
             raise IndexError(f"sequence {index} out of range for {len(self)} sequences")
         shard = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        return shard, int(index - self._offsets[shard])
+
+    def raw(self, index: int, fields=None) -> dict[str, np.ndarray]:
+        """Sequence ``index`` as stored (uint8 encodings, see `dogm_jax.data.build.FIELDS`); only
+        ``fields`` (names) if given, so that scanning a split for a flag reads just that flag."""
+        shard, position = self._locate(index)
         arrays = self._shard(shard)
-        return {field: np.asarray(array[index - self._offsets[shard]]) for field, array in arrays.items()}
+        return {field: np.asarray(arrays[field][position]) for field in (fields or arrays)}
 
     def window(self, index: int) -> tuple[str, int]:
         """``(scene name, first input frame)`` of sequence ``index`` (from its shard's meta.json)."""
-        if not 0 <= index < len(self):
-            raise IndexError(f"sequence {index} out of range for {len(self)} sequences")
-        shard = int(np.searchsorted(self._offsets, index, side="right") - 1)
-        path = self.root / self.split / self.shards[shard]["name"] / "meta.json"
-        try:
-            windows = json.loads(path.read_text())["windows"]
-        except (OSError, ValueError, KeyError) as error:
-            raise DatasetError(f"{path} is missing or has no window list ({error}); {_rebuild_hint(self.root)}") from None
-        name, first = windows[index - self._offsets[shard]]
+        shard, position = self._locate(index)
+        name, first = self._windows(shard)[position]
         return str(name), int(first)
+
+    def _windows(self, shard: int) -> list:
+        with self._lock:
+            if shard not in self._window_lists:
+                path = self.root / self.split / self.shards[shard]["name"] / "meta.json"
+                try:
+                    self._window_lists[shard] = json.loads(path.read_text())["windows"]
+                except (OSError, ValueError, KeyError) as error:
+                    raise DatasetError(f"{path} is missing or has no window list ({error}); "
+                                       f"{_rebuild_hint(self.root)}") from None
+            return self._window_lists[shard]
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         return decode(self.raw(index))

@@ -148,15 +148,15 @@ def arcline_points(path: dict, step_m: float = 0.5) -> tuple[np.ndarray, np.ndar
     radius = float(path["radius"])
     points, headings = [(x, y)], [yaw]
     for letter, length in zip(path["shape"], path["segment_length"]):
+        if letter not in "LSR":
+            raise NuScenesError(f"arcline path shape {path['shape']!r}: segments are L, S or R")
         length = float(length)
         if length <= 0:
             continue
         n = max(int(math.ceil(length / step_m)), 1)
-        if letter not in "LSR":
-            raise NuScenesError(f"arcline path shape {path['shape']!r}: segments are L, S or R")
+        ds = length / n
         turn = 0.0 if letter == "S" or radius <= 0 else (1.0 if letter == "L" else -1.0) / radius
         for _ in range(n):
-            ds = length / n
             if turn == 0.0:
                 x, y = x + ds * math.cos(yaw), y + ds * math.sin(yaw)
             else:  # exact arc of curvature `turn`

@@ -95,7 +95,7 @@ def filter_forecast_predictor(dataset: SequenceDataset, config: build.BuildConfi
         scene = cached[name]
         window = build.window_starts(len(scene), config).index(first)
         key, _ = build.window_key_and_rng(config, names.index(name), window)
-        present = build.filter_window(scene, first, config, key).present
+        present = build.filter_window(scene, first, config, key, with_future=False).present
         present_index = first + config.input_frames - 1
         dt = scene.frames[present_index + config.target_step_frames].timestamp_s - scene.frames[present_index].timestamp_s
         images = forecast(present, config.filter, dt=float(dt), num_steps=config.num_targets - 1, age=age)

@@ -428,7 +428,7 @@ def forecast(state: FilterState, params: FilterParams, dt: float, num_steps: int
     if not age:
         params = dataclasses.replace(params, ageing_time_constant_s=1e30)  # exp(-dt / tau) = 1
     if key is None:
-        # Zero noise, and dummy keys (unused: `_forecast` draws only when noise is on).
+        # No process noise: the key is a placeholder that `_forecast` does not draw from.
         return _forecast(state, params, jax.random.key(0), dt, num_steps, with_noise=False)
     return _forecast(state, params, key, dt, num_steps, with_noise=True)
 
@@ -436,9 +436,11 @@ def forecast(state: FilterState, params: FilterParams, dt: float, num_steps: int
 @functools.partial(jax.jit, static_argnames=("dt", "num_steps", "with_noise"))
 def _forecast(state: FilterState, params: FilterParams, key, dt: float, num_steps: int, with_noise: bool):
     def body(carry, k):
-        noise = draw_step_noise(k, params)
-        if not with_noise:
-            noise = noise._replace(position=jnp.zeros_like(noise.position), velocity=jnp.zeros_like(noise.velocity))
+        if with_noise:
+            noise = draw_step_noise(k, params)
+        else:  # predict reads only the process noise; no random numbers are drawn
+            zeros = jnp.zeros((params.num_particles, 2), jnp.float32)
+            noise = StepNoise(zeros, zeros, None, None, None, None)
         pred = predict(carry, jnp.float32(dt), noise, params)
         # Particle weights capped as the cell's D (what `update` does with a vacuous measurement).
         particles = pred.particles._replace(weight=pred.particles.weight * pred.cap.reshape(-1)[pred.cell])
