@@ -21,9 +21,9 @@ import time
 
 import jax
 
-from dogm_jax.data import build
 from benchmarks.sim_throughput import compile_buckets
-from experiments.make_dataset import load_config
+from dogm_jax.config import load_experiment
+from dogm_jax.data import build
 
 
 def main():
@@ -31,7 +31,7 @@ def main():
     parser.add_argument("--config", default="experiments/configs/quick.py")
     parser.add_argument("--scenes", type=int, default=4)
     args = parser.parse_args()
-    config = load_config(args.config)
+    config = load_experiment(args.config).data
     source = build.make_source(config)
     names = list(source.scene_names())[: args.scenes]
     times = {"simulation": 0.0, "filtering": 0.0, "rasterisation": 0.0, "writing": 0.0}

@@ -42,7 +42,7 @@ def measure(name: str, repeats: int) -> dict:
              "map": rng.uniform(size=(batch_size, size, size, 3)).astype(np.float32),
              "y": (rng.uniform(size=(batch_size, 6, size, size, 1)) < 0.05).astype(np.float32),
              "index": np.arange(batch_size, dtype=np.int64)}
-    step = steps.jit_train_step(graphdef, tx, model_config.latent_dim)
+    step = steps.jit_train_step(graphdef, tx, model_config)
 
     def timed(fn):
         start = time.perf_counter()
@@ -80,7 +80,7 @@ def main():
     for name in args.configs:
         out = subprocess.run([sys.executable, "-m", "benchmarks.train_throughput", "--one", name, "--repeats", str(args.repeats)],
                              capture_output=True, text=True)
-        line = next((l for l in out.stdout.splitlines() if l.startswith("RESULT ")), None)
+        line = next((text for text in out.stdout.splitlines() if text.startswith("RESULT ")), None)
         if line is None:
             raise SystemExit(f"config {name} failed:\n{out.stderr[-2000:]}")
         rows.append(json.loads(line[7:]))

@@ -1,4 +1,4 @@
-"""Poses, boxes and rasterisation of polygons onto a `GridSpec`.
+"""Poses, boxes and the one rasteriser of polygons onto a `GridSpec`.
 
 Conventions:
 
@@ -7,13 +7,24 @@ Conventions:
   parent frame: ``p_parent = T[:3, :3] @ p_child + T[:3, 3]``.
 * A box is ``(cx, cy, yaw, length, width)``: centre, heading, extent along / across the heading.
 
-All functions are pure jax.numpy and work under `jit` and `vmap`.
+Rasterisation has one rule, "a cell is set when its *centre* lies inside the shape", and one
+implementation of it, `inside_polygon` (the even-odd crossing test, computed as matplotlib's
+``Path.contains_points`` computes it, so vertices and edges that pass exactly through a cell centre
+are decided the same way). It serves two callers:
+
+* inside `jit` (metrics): `polygon_masks` / `box_masks`, jax.numpy over the whole grid;
+* on the host (dataset build, simulator): `polygon_cells` / `polygons_mask` / `boxes_mask` /
+  `polyline_mask`, NumPy float64 over each shape's bounding box (fast for many small shapes).
+
+`se2_to_se3`, `box_corners` and the masks work under `jit` and `vmap`; ``xp=numpy`` variants run
+on the host without dispatch.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dogm_jax.grid import GridSpec
 
@@ -36,31 +47,6 @@ def se2_to_se3(pose2, z=0.0, xp=jnp):
             xp.stack([zero, zero, zero, one]),
         ]
     )
-
-
-def invert_se3(transform):
-    """Inverse of a ``(4, 4)`` rigid transform."""
-    rotation, translation = transform[:3, :3], transform[:3, 3]
-    inv_rot = rotation.T
-    top = jnp.concatenate([inv_rot, (-inv_rot @ translation)[:, None]], axis=1)
-    return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype=transform.dtype)], axis=0)
-
-
-def transform_points(transform, points):
-    """Apply a ``(4, 4)`` transform to ``(N, 3)`` points -> ``(N, 3)``."""
-    return points @ transform[:3, :3].T + transform[:3, 3]
-
-
-def relative_pose2(frame_pose2, pose2):
-    """Express SE(2) poses ``(..., 3)`` in the frame of ``frame_pose2`` ``(3,)`` -> ``(..., 3)``.
-
-    Used to put world poses into a sequence's allo-centric grid frame.
-    """
-    fx, fy, fyaw = frame_pose2[0], frame_pose2[1], frame_pose2[2]
-    c, s = jnp.cos(fyaw), jnp.sin(fyaw)
-    dx, dy = pose2[..., 0] - fx, pose2[..., 1] - fy
-    yaw = jnp.arctan2(jnp.sin(pose2[..., 2] - fyaw), jnp.cos(pose2[..., 2] - fyaw))
-    return jnp.stack([c * dx + s * dy, -s * dx + c * dy, yaw], axis=-1)
 
 
 def box_corners(boxes, xp=jnp):
@@ -87,71 +73,104 @@ def box_corners(boxes, xp=jnp):
     return xp.stack([x, y], axis=-1)
 
 
-def convex_polygon_masks(grid: GridSpec, polygons, valid=None):
-    """Rasterise convex polygons: which cell centres lie inside each polygon.
+def inside_polygon(x, y, vertices, xp=jnp):
+    """Even-odd rule: which points ``(x, y)`` lie inside a simple polygon.
+
+    Args:
+      x, y: broadcastable arrays of point coordinates (grid frame, metres).
+      vertices: ``(V, 2)`` polygon vertices, either winding, closed implicitly (the last vertex
+        connects to the first). A polygon padded by repeating its last vertex is the same polygon
+        (a zero-length edge crosses nothing).
+      xp: ``jax.numpy`` (traceable; float32) or ``numpy`` (float64, host).
+    Returns:
+      bool array of the broadcast shape of ``x`` and ``y``.
+    """
+    vertices = xp.asarray(vertices)
+    inside = xp.zeros(xp.broadcast_shapes(xp.shape(x), xp.shape(y)), dtype=bool)
+    num = vertices.shape[0]
+    for i in range(num):  # V is small and static: unrolled under jit
+        x0, y0 = vertices[i - 1, 0], vertices[i - 1, 1]
+        x1, y1 = vertices[i, 0], vertices[i, 1]
+        above0, above1 = y0 >= y, y1 >= y
+        # The edge crosses the point's horizontal line; the cross-multiplied side test avoids a
+        # division (and so horizontal edges need no special case).
+        side = ((y1 - y) * (x0 - x1) >= (x1 - x) * (y0 - y1)) == above1
+        inside = inside ^ ((above0 != above1) & side)
+    return inside
+
+
+def polygon_masks(grid: GridSpec, polygons, valid=None):
+    """Rasterise polygons inside `jit`: which cell centres lie inside each polygon.
 
     Args:
       grid: the grid.
-      polygons: ``(K, V, 2)`` vertices in the grid frame, counter-clockwise or clockwise (each
-        polygon consistently). Polygons with fewer vertices may repeat their last vertex.
+      polygons: ``(K, V, 2)`` vertices in the grid frame (any winding; pad shorter polygons by
+        repeating their last vertex).
       valid: optional ``(K,)`` bool; invalid polygons give empty masks.
     Returns:
       ``(K, H, W)`` bool.
     """
     x, y = grid.cell_centers()
     polygons = jnp.asarray(polygons, jnp.float32)
-    start = polygons
-    end = jnp.roll(polygons, -1, axis=1)
-    edge = end - start  # (K, V, 2)
-    # Signed area decides orientation, so both windings work.
-    area2 = jnp.sum(start[..., 0] * end[..., 1] - end[..., 0] * start[..., 1], axis=1)  # (K,)
-    orient = jnp.where(area2 >= 0, 1.0, -1.0)[:, None, None, None]
-    # cross(edge, p - start) >= 0 for every edge <=> inside (for CCW); degenerate edges give 0.
-    cross = (
-        edge[..., 0, None, None] * (y[None, None] - start[..., 1, None, None])
-        - edge[..., 1, None, None] * (x[None, None] - start[..., 0, None, None])
-    )  # (K, V, H, W)
-    inside = jnp.all(cross * orient >= 0.0, axis=1) & (jnp.abs(area2) > 0)[:, None, None]
+    masks = jax.vmap(lambda vertices: inside_polygon(x, y, vertices))(polygons)
     if valid is not None:
-        inside = inside & jnp.asarray(valid, bool)[:, None, None]
-    return inside
+        masks = masks & jnp.asarray(valid, bool)[:, None, None]
+    return masks
 
 
 def box_masks(grid: GridSpec, boxes, valid=None):
-    """Rasterise boxes ``(K, 5)`` -> ``(K, H, W)`` bool (cell centres inside each box)."""
-    return convex_polygon_masks(grid, box_corners(boxes), valid)
+    """Rasterise boxes ``(K, >=5)`` inside `jit` -> ``(K, H, W)`` bool (cell centres inside each box)."""
+    return polygon_masks(grid, box_corners(boxes), valid)
 
 
-def polygon_mask(grid: GridSpec, vertices, valid=None):
-    """Rasterise one simple polygon (convex or not) by the even-odd rule.
+def polygon_cells(grid: GridSpec, polygon) -> tuple[np.ndarray, np.ndarray]:
+    """Host form: ``(rows, cols)`` of the cells whose centres lie inside a simple polygon ``(V, 2)``."""
+    polygon = np.asarray(polygon, np.float64)
+    row_f, col_f = grid.cell_of(polygon)
+    r0, r1 = max(int(np.floor(row_f.min())), 0), min(int(np.ceil(row_f.max())), grid.rows - 1)
+    c0, c1 = max(int(np.floor(col_f.min())), 0), min(int(np.ceil(col_f.max())), grid.cols - 1)
+    if r0 > r1 or c0 > c1:
+        return np.zeros((0,), np.int64), np.zeros((0,), np.int64)
+    rows, cols = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
+    x = grid.x_max_m - (rows + 0.5) * grid.resolution_m
+    y = grid.y_max_m - (cols + 0.5) * grid.resolution_m
+    inside = inside_polygon(x, y, polygon, xp=np)
+    return rows[inside], cols[inside]
 
-    Args:
-      grid: the grid.
-      vertices: ``(V, 2)`` vertices in the grid frame (closed implicitly: last connects to first).
-      valid: optional ``(V,)`` bool: a padded polygon marks its padding vertices invalid; an edge
-        is used only when both its vertices are valid, and the last valid vertex closes the ring.
-    Returns:
-      ``(H, W)`` bool.
-    Memory is ``O(H * W)``: the edges are scanned one at a time.
-    """
-    x, y = grid.cell_centers()
-    vertices = jnp.asarray(vertices, jnp.float32)
-    num = vertices.shape[0]
-    valid = jnp.ones((num,), dtype=bool) if valid is None else jnp.asarray(valid, bool)
-    # Closing vertex for each vertex: the next valid one, wrapping to the first valid one.
-    idx = jnp.arange(num)
-    first_valid = jnp.argmax(valid)
-    next_idx = jnp.where((idx + 1 < num) & jnp.roll(valid, -1), idx + 1, first_valid)
 
-    def crossing(parity, i):
-        a, b = vertices[i], vertices[next_idx[i]]
-        use = valid[i]
-        straddles = (a[1] > y) != (b[1] > y)
-        # x of the edge at the cell's y; safe division where the edge is horizontal.
-        dy = jnp.where(b[1] == a[1], 1.0, b[1] - a[1])
-        x_at = a[0] + (y - a[1]) * (b[0] - a[0]) / dy
-        hit = use & straddles & (x < x_at)
-        return parity ^ hit, None
+def polygons_mask(grid: GridSpec, polygons) -> np.ndarray:
+    """Host form: ``(H, W)`` bool union of polygons (each ``(V, 2)``, grid frame)."""
+    mask = np.zeros(grid.shape, bool)
+    for polygon in polygons:
+        mask[polygon_cells(grid, polygon)] = True
+    return mask
 
-    parity, _ = jax.lax.scan(crossing, jnp.zeros(grid.shape, dtype=bool), idx)
-    return parity
+
+def boxes_mask(grid: GridSpec, boxes) -> np.ndarray:
+    """Host form: ``(H, W)`` bool union of boxes ``(K, >=5)`` (grid frame)."""
+    boxes = np.asarray(boxes, np.float64)
+    if boxes.size == 0:
+        return np.zeros(grid.shape, bool)
+    return polygons_mask(grid, box_corners(boxes.reshape(-1, boxes.shape[-1]), xp=np))
+
+
+def polyline_mask(grid: GridSpec, lines, width_m: float) -> np.ndarray:
+    """Host form: ``(H, W)`` bool: cells within ``width_m / 2`` of any polyline segment (lines ``(L, 2)``)."""
+    mask = np.zeros(grid.shape, bool)
+    for line in lines:
+        for quad in segment_quads(np.asarray(line, np.float64), 0.5 * width_m):
+            mask[polygon_cells(grid, quad)] = True
+    return mask
+
+
+def segment_quads(line, half_width) -> np.ndarray:
+    """One rectangle ``(4, 2)`` per segment of a polyline ``(L, 2)``, slightly extended to close the joints."""
+    d = np.diff(line, axis=0)
+    length = np.linalg.norm(d, axis=1)
+    keep = length > 1e-9
+    a, d, length = line[:-1][keep], d[keep], length[keep]
+    u = d / length[:, None]
+    n = np.stack([-u[:, 1], u[:, 0]], -1) * half_width
+    a = a - u * half_width
+    b = a + d + 2 * u * half_width
+    return np.stack([a + n, a - n, b - n, b + n], 1)

@@ -76,7 +76,7 @@ def _to_ego_view(world_to_ego, xy):
 
 
 def draw_frame(ax, frame, vector_map, view_pose=None):
-    """Draw one `dogm_jax.data.source.Frame` on ``ax`` in the frame of ``view_pose``.
+    """Draw one `dogm_jax.scene.Frame` on ``ax`` in the frame of ``view_pose``.
 
     Map layers (drivable area, lane centre lines, dividers, road edges), lidar points coloured by
     height above the ground, vehicle boxes (moving solid, stopped dashed), other objects by class

@@ -10,9 +10,8 @@ future steps (per-step values and the soft-IoU in the CSV).
 
 from __future__ import annotations
 
-
 from dogm_jax.data.loader import SequenceDataset
-from dogm_jax.eval import evaluate as evaluation
+from dogm_jax.train.predict import trained_predictor
 from experiments import common
 
 VARIANTS = ("dogm", "dogm_map", "dogm_semantics", "ours")
@@ -27,7 +26,7 @@ def run(setup: common.Setup, variants=VARIANTS, log=print) -> tuple[list[dict], 
     rows = []
     for name in variants:
         trained = common.train_or_restore(setup, name, log)
-        predict = evaluation.trained_predictor(trained.config.model, trained.graphdef, trained.state, val.network_grid)
+        predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, val.network_grid)
         rows.append(common.evaluate_row(LABELS[name], predict, val, semantic_source="annotations", target="perceived",
                                         batch_size=setup.base.train.batch_size,
                                         provenance=common.provenance(setup, trained.checkpoint, val)))
@@ -36,11 +35,15 @@ def run(setup: common.Setup, variants=VARIANTS, log=print) -> tuple[list[dict], 
 
 
 def main(argv=None):
-    setup = common.setup_from_args(common.experiment_parser(__doc__).parse_args(argv))
+    setup = common.setup_from_args(common.experiment_parser("experiments.ablation", __doc__).parse_args(argv))
     _, markdown = run(setup)
     print(markdown)
     print(f"tables in {setup.out / 'ablation'}")
 
 
+def cli():
+    common.run_cli(main)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

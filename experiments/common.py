@@ -1,7 +1,8 @@
-"""What the experiment scripts share: model variants, train-or-reuse, evaluation rows, tables.
+"""What the experiment scripts share: options, model variants, train-or-reuse, evaluation rows, tables.
 
-Every experiment reads a config file (``experiments/configs/quick.py``, ``paper.py``): its
-``get_config()`` is the forecaster's `ExperimentConfig` (dataset, model, training) and its
+Every script takes ``--config FILE`` (default: `DEFAULT_CONFIG`, the quick CPU size), any number of
+``--set FIELD=VALUE`` overrides (`dogm_jax.config.apply_overrides`) and ``--out DIR``. A config
+file's ``get_config()`` is the forecaster's `ExperimentConfig` (dataset, model, training) and its
 ``ogm_model(kind)`` the size of the OGM baselines. Trained models live under
 ``<out>/models/<variant>/`` and are shared by the experiments (the demo's models are reused by
 `compare_ogm`, and so on); a model is trained once (``trained.json`` marks it done) and then
@@ -21,12 +22,16 @@ import time
 
 import jax
 
+from dogm_jax.config import ExperimentConfig, apply_overrides, load_config_file, load_experiment, resume_key, write_config_json
 from dogm_jax.data.build import build_dataset
 from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.errors import ConfigError, DogmError
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.models.ogm import OGMConfig
-from dogm_jax.train.loop import ExperimentConfig, restore_trained, resume_key, train
-from experiments.make_dataset import load_config_module
+from dogm_jax.train.loop import restore_trained, train
+from experiments import plots
+
+DEFAULT_CONFIG = pathlib.Path(__file__).parent / "configs" / "quick.py"
 
 
 class ProgressBar:
@@ -60,45 +65,72 @@ class Setup:
         return self.base.data.name
 
 
-def experiment_parser(doc: str, train_seconds: float | None = None) -> argparse.ArgumentParser:
-    """The options every experiment script takes: --config, --out, --train-seconds, --train-steps."""
-    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="experiments/configs/quick.py")
-    parser.add_argument("--out", default=None, help="default: out/experiments/<config name>")
-    parser.add_argument("--train-seconds", type=float, default=train_seconds,
-                        help=f"training budget per model, seconds (default: {train_seconds or 'the config'})")
-    parser.add_argument("--train-steps", type=int, default=None, help="training budget per model, steps")
+def parser(module: str, doc: str) -> argparse.ArgumentParser:
+    """An argument parser whose usage line is ``python -m <module>`` and whose description is the
+    script's docstring as plain text; with the ``--config`` and ``--set`` options every script takes."""
+    parser = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.replace("``", ""),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="a config file (default: %(default)s)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a config value, e.g. --set train.learning_rate=1e-3 --set data.num_train_scenes=100 "
+                             "(repeatable)")
     return parser
 
 
-def setup_from_args(args) -> "Setup":
-    """The `Setup` of parsed `experiment_parser` options; turns on the persistent compilation
-    cache (``out/jax_cache``, unless ``JAX_COMPILATION_CACHE_DIR`` is set) so reruns start fast."""
+def experiment_parser(module: str, doc: str, train_seconds: float | None = None) -> argparse.ArgumentParser:
+    """The options of the experiment scripts: --config, --set, --out, --train-seconds, --train-steps."""
+    p = parser(module, doc)
+    p.add_argument("--out", default=None, help="output folder (default: out/experiments/<config name>)")
+    p.add_argument("--train-seconds", type=float, default=train_seconds,
+                   help=f"training budget per model, seconds (default: {train_seconds or 'the config'})")
+    p.add_argument("--train-steps", type=int, default=None, help="training budget per model, steps")
+    return p
+
+
+def use_compilation_cache():
+    """Turn on JAX's persistent compilation cache (``out/jax_cache``, unless
+    ``JAX_COMPILATION_CACHE_DIR`` is set) so reruns start fast."""
     if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         jax.config.update("jax_compilation_cache_dir", str(pathlib.Path("out/jax_cache").absolute()))
-    return load_setup(args.config, args.out, args.train_seconds, args.train_steps)
+
+
+def setup_from_args(args) -> "Setup":
+    """The `Setup` of parsed `experiment_parser` options (the effective config is written to
+    ``<out>/config.json``); turns on the compilation cache."""
+    use_compilation_cache()
+    setup = load_setup(args.config, args.out, args.train_seconds, args.train_steps, args.overrides)
+    write_config_json(setup.base, setup.out)
+    return setup
 
 
 def load_setup(config_path: str, out: str | None = None, train_seconds: float | None = None,
-               train_steps: int | None = None) -> Setup:
-    """Read a config file; ``train_seconds`` / ``train_steps`` replace every model's training
-    budget (steps: the same for every model whatever the machine's load; seconds: a known
-    run time)."""
-    module = load_config_module(config_path)
-    base = module.get_config()
-    if not isinstance(base, ExperimentConfig):
-        raise SystemExit(f"{config_path}: get_config() must return an ExperimentConfig")
+               train_steps: int | None = None, overrides=()) -> Setup:
+    """Read a config file and apply ``overrides`` (``--set``); ``train_seconds`` / ``train_steps``
+    replace every model's training budget (steps: the same for every model whatever the machine's
+    load; seconds: a known run time)."""
+    module = load_config_file(config_path)
     if not hasattr(module, "ogm_model"):
-        raise SystemExit(f"{config_path} defines no ogm_model(kind) (the OGM baselines' size)")
+        raise ConfigError(f"{config_path} defines no ogm_model(kind) (the OGM baselines' size)")
+    base = load_experiment(config_path, overrides)
     if train_seconds is not None:
         if train_seconds <= 0:
-            raise SystemExit(f"--train-seconds must be > 0, got {train_seconds}")
-        base = dataclasses.replace(base, train=dataclasses.replace(base.train, max_seconds=float(train_seconds)))
+            raise ConfigError(f"--train-seconds must be > 0, got {train_seconds}")
+        base = apply_overrides(base, [f"train.max_seconds={float(train_seconds)}"])
     if train_steps is not None:
         if train_steps < 1:
-            raise SystemExit(f"--train-steps must be >= 1, got {train_steps}")
-        base = dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=int(train_steps), max_seconds=None))
-    return Setup(config_path, base, module.ogm_model, pathlib.Path(out or f"out/experiments/{base.data.name}"))
+            raise ConfigError(f"--train-steps must be >= 1, got {train_steps}")
+        base = apply_overrides(base, [f"train.max_steps={int(train_steps)}", "train.max_seconds=none"])
+    return Setup(str(config_path), base, module.ogm_model, pathlib.Path(out or f"out/experiments/{base.data.name}"))
+
+
+def run_cli(main, argv=None):
+    """Run a script's ``main``; the project's own errors (config, dataset, nuScenes: `DogmError`)
+    are printed as one line and exit with status 2 instead of a traceback."""
+    try:
+        return main(argv)
+    except DogmError as error:
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def ensure_dataset(setup: Setup, log=print):
@@ -143,9 +175,9 @@ def variant(setup: Setup, name: str) -> ExperimentConfig:
     if name in ("predrnn", "taa_convlstm"):
         model = setup.ogm_model(name)
         if not isinstance(model, OGMConfig):
-            raise SystemExit(f"{setup.config_path}: ogm_model({name!r}) must return an OGMConfig")
+            raise ConfigError(f"{setup.config_path}: ogm_model({name!r}) must return an OGMConfig")
         return dataclasses.replace(base, model=model, train=with_train(target="all"))
-    raise ValueError(f"unknown variant {name!r}")
+    raise ConfigError(f"unknown variant {name!r}")
 
 
 @dataclasses.dataclass
@@ -169,10 +201,11 @@ def train_or_restore(setup: Setup, name: str, log=print) -> Trained:
     done = json.loads(marker.read_text()) if marker.is_file() else None
     if done is None or resume_key(done["resume_key"]) != config.resume_key():
         if done is not None:
-            raise SystemExit(f"{workdir} holds a model of another config; delete it or use another --out")
+            raise ConfigError(f"{workdir} holds a model of another config; delete it or use another --out")
         t = config.train
         log(f"training {name} (budget: {t.epochs} epochs, {t.max_steps} steps, {t.max_seconds} s) in {workdir} ...")
         result = train(config, workdir, log=lambda line: log(f"  [{name}] {line}"))
+        plots.save_training_figure(workdir)
         marker.write_text(json.dumps({"resume_key": config.resume_key(), "status": result["status"],
                                       "step": result["step"], "max_steps": t.max_steps, "max_seconds": t.max_seconds},
                                      indent=1))

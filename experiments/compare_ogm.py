@@ -18,6 +18,7 @@ import pathlib
 
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval import evaluate as evaluation
+from dogm_jax.train.predict import trained_predictor
 from experiments import common
 
 METHODS = ("persistence", "filter_forecast", "predrnn", "taa_convlstm", "ours_detector_all", "ours_all")
@@ -50,7 +51,7 @@ def method_row(setup: common.Setup, method: str, val: SequenceDataset, log=print
         checkpoint = "none (the dataset's filter, rerun)"
     else:
         trained = common.train_or_restore(setup, method, log)
-        predict = evaluation.trained_predictor(trained.config.model, trained.graphdef, trained.state, grid)
+        predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, grid)
         checkpoint, semantic_source = trained.checkpoint, trained.config.train.semantic_source
     return common.evaluate_row(LABELS[method], predict, val, semantic_source=semantic_source, target="all",
                                batch_size=batch_size, provenance=common.provenance(setup, checkpoint, val))
@@ -91,7 +92,7 @@ def run(setup: common.Setup, methods=METHODS, log=print) -> tuple[list[dict], st
 
 
 def main(argv=None):
-    parser = common.experiment_parser(__doc__)
+    parser = common.experiment_parser("experiments.compare_ogm", __doc__)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     args = parser.parse_args(argv)
     setup = common.setup_from_args(args)
@@ -100,5 +101,9 @@ def main(argv=None):
     print(f"tables and Fig. 4 in {setup.out / 'compare_ogm'}")
 
 
+def cli():
+    common.run_cli(main)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -1,6 +1,6 @@
 """The whole pipeline on the simulated world in one command (the README's main job).
 
-    python -m experiments.demo [--config experiments/configs/quick.py] [--train-seconds 240] [--out DIR]
+    python -m experiments.demo [--config experiments/configs/quick.py] [--set FIELD=VALUE] [--train-seconds 240] [--out DIR]
 
 simulate (the built-in traffic world, lidar) -> filter (the DOGM of every sweep) -> dataset
 (sequences of the config: 32 scenes at the quick size) -> train the forecaster and PredRNN v2 ->
@@ -51,8 +51,8 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
         "## Example forecasts", "",
         *[f"![{path.stem}]({relative(path)})" for path in figure_paths], "",
         "## Training curves", "",
-        *[f"- {name}: {relative(setup.out / 'models' / name / 'loss_curve.png')}" for name in DEMO_METHODS
-          if (setup.out / "models" / name / "loss_curve.png").is_file()], "",
+        *[f"- {name}: {relative(setup.out / 'models' / name / 'training_curves.png')}" for name in DEMO_METHODS
+          if (setup.out / "models" / name / "training_curves.png").is_file()], "",
         "More: `python -m experiments.compare_ogm` (adds TAAConvLSTM and the detector-semantics model), "
         f"`python -m experiments.ablation` ({', '.join(ablation.LABELS.values())}).",
     ]
@@ -62,7 +62,7 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
 
 
 def main(argv=None):
-    args = common.experiment_parser(__doc__, train_seconds=240.0).parse_args(argv)
+    args = common.experiment_parser("experiments.demo", __doc__, train_seconds=240.0).parse_args(argv)
     setup = common.setup_from_args(args)
     timings, start = {}, time.perf_counter()
     common.ensure_dataset(setup)
@@ -78,5 +78,9 @@ def main(argv=None):
     print(f"report: {path}")
 
 
+def cli():
+    common.run_cli(main)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

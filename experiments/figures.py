@@ -17,6 +17,7 @@ from flax import nnx
 
 from dogm_jax import viz
 from dogm_jax.data.loader import SequenceDataset, decode
+from dogm_jax.errors import ConfigError
 from dogm_jax.models.forecaster import sample_futures
 from experiments import common
 
@@ -38,7 +39,7 @@ def run(setup: common.Setup, sequences=None, samples: int = 3, seed: int = 0, lo
     paths = []
     for index in sequences if sequences is not None else busiest_sequences(val, 2):
         if not 0 <= index < len(val):
-            raise SystemExit(f"--sequences: {index} is not a validation sequence (0 ... {len(val) - 1})")
+            raise ConfigError(f"--sequences: {index} is not a validation sequence (0 ... {len(val) - 1})")
         sample = decode(val.raw(index), trained.config.train.semantic_source, trained.config.train.target)
         x, map_image = sample["x"][None], sample["map"][None]
         mean = jax.nn.sigmoid(model(x, map_image, mode="mean")["logits"])[0]
@@ -52,16 +53,20 @@ def run(setup: common.Setup, sequences=None, samples: int = 3, seed: int = 0, lo
 
 
 def main(argv=None):
-    parser = common.experiment_parser(__doc__)
+    parser = common.experiment_parser("experiments.figures", __doc__)
     parser.add_argument("--sequences", type=int, nargs="+", default=None, help="default: the two busiest")
     parser.add_argument("--samples", type=int, default=3, help="sampled futures per sequence")
     args = parser.parse_args(argv)
     if args.samples < 0:
-        raise SystemExit("--samples must be >= 0")
+        raise ConfigError("--samples must be >= 0")
     setup = common.setup_from_args(args)
     for path in run(setup, args.sequences, args.samples):
         print(path)
 
 
+def cli():
+    common.run_cli(main)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -42,7 +42,7 @@ def classification_report(params, final, last_frame, to_grid) -> list[str]:
     objects = last_frame.objects
     for footprint, n, category in zip(objects.footprint, objects.num_vertices, objects.category):
         if category == "building":
-            buildings |= np.asarray(geometry.polygon_mask(grid, points_to_frame(to_grid, footprint[:n]).astype(np.float32)))
+            buildings |= np.asarray(geometry.polygon_masks(grid, points_to_frame(to_grid, footprint[:n])[None])[0])
     regions["buildings"] = buildings
     lines = []
     for label, region in regions.items():
@@ -56,7 +56,8 @@ def classification_report(params, final, last_frame, to_grid) -> list[str]:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m experiments.sim_demo", description=__doc__.replace("``", ""),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene-type", default="urban", choices=sorted(SCENE_TYPES))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=30)
@@ -110,5 +111,9 @@ def main(argv=None):
         print(f"wrote {out / name}")
 
 
-if __name__ == "__main__":
+def cli():
     main()
+
+
+if __name__ == "__main__":
+    cli()

@@ -69,7 +69,7 @@ def test_ogm_predictor_fits_one_batch(kind):
              "future_dogm": jnp.asarray(future), "index": jnp.arange(2)}
     tx = optax.adam(3e-3)
     graphdef, state = steps.create_state(config, tx, seed=0)
-    step = steps.jit_train_step(graphdef, tx, config.latent_dim, steps.LossConfig(pos_weight=1.0))
+    step = steps.jit_train_step(graphdef, tx, config, steps.LossConfig(pos_weight=1.0))
     losses = []
     for _ in range(60):
         state, metrics = step(state, batch)

@@ -7,16 +7,18 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import TINY
 
+from dogm_jax import geometry
 from dogm_jax.data import raster
-from dogm_jax.data.build import FIELDS, box_perceived, build_dataset, window_starts
+from dogm_jax.data.build import box_perceived, build_dataset, window_starts
 from dogm_jax.data.frames import boxes_to_frame, world_to_frame
 from dogm_jax.data.loader import DatasetError, SequenceDataset, vehicle_masks
+from dogm_jax.data.schema import FIELDS
 from dogm_jax.data.semantics import semantic_channel
 from dogm_jax.grid import GridSpec
 from dogm_jax.sim.scene import SimSource
+
 
 @pytest.fixture(scope="module")
 def built(tiny_dataset):
@@ -72,7 +74,7 @@ def test_ego_box_is_in_every_target(built):
     present = first + TINY.input_frames - 1
     for j in range(TINY.num_targets):
         ego = boxes_to_frame(to_grid, scene.frames[present + 5 * j].ego_box)
-        ego_cells = raster.boxes_mask(TINY.network_grid, ego)
+        ego_cells = geometry.boxes_mask(TINY.network_grid, ego)
         assert ego_cells.sum() > 0
         for name in ("target_perceived", "target_all"):
             assert np.all(raw[name][j][ego_cells] == 1), (name, j)
@@ -107,14 +109,14 @@ def test_semantic_rule_on_hand_made_cells():
 def test_resizing_preserves_vehicle_area():
     fine, coarse = GridSpec.paper(), GridSpec(-10.0, 50.0, -30.0, 30.0, 60.0 / 256)
     boxes = np.array([[12.3, 4.1, 0.4, 4.6, 1.9, 1.6], [30.0, -7.7, 2.0, 10.5, 2.5, 3.5], [3.0, 0.2, -1.2, 4.1, 1.8, 1.5]])
-    mask = raster.boxes_mask(fine, boxes).astype(np.float32)
+    mask = geometry.boxes_mask(fine, boxes).astype(np.float32)
     resized = raster.area_resize(mask[..., None], coarse.shape)[..., 0]
     area = lambda m, g: float(m.sum()) * g.resolution_m**2
     assert area(resized, coarse) == pytest.approx(area(mask, fine), rel=1e-4)  # exact up to float32
     true_area = float(np.sum(boxes[:, 3] * boxes[:, 4]))
     assert area(mask, fine) == pytest.approx(true_area, rel=0.02)
     # Binary masks are rasterised directly at the coarse grid: area within a cell-size tolerance.
-    assert area(raster.boxes_mask(coarse, boxes), coarse) == pytest.approx(true_area, rel=0.1)
+    assert area(geometry.boxes_mask(coarse, boxes), coarse) == pytest.approx(true_area, rel=0.1)
 
 
 def test_killed_build_resumes_to_the_same_bytes(built, tmp_path):

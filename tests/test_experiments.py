@@ -5,11 +5,12 @@ import csv
 import json
 
 import pytest
-
 from conftest import TINY
-from dogm_jax.models.ogm import OGMConfig
-from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 from test_train import TINY_MODEL
+
+from dogm_jax.config import ExperimentConfig, TrainConfig
+from dogm_jax.errors import ConfigError
+from dogm_jax.models.ogm import OGMConfig
 from experiments import ablation, common, compare_ogm, demo, figures
 
 
@@ -71,11 +72,11 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     assert common.variant(setup, "ours_detector_all").train.semantic_source == "detector"
     by_steps = common.load_setup("experiments/configs/quick.py", train_steps=50)
     assert by_steps.base.train.max_steps == 50 and by_steps.base.train.max_seconds is None
-    with pytest.raises(SystemExit, match="train-steps"):
+    with pytest.raises(ConfigError, match="train-steps"):
         common.load_setup("experiments/configs/quick.py", train_steps=0)
-    with pytest.raises(SystemExit, match="train-seconds"):
+    with pytest.raises(ConfigError, match="train-seconds"):
         common.load_setup("experiments/configs/quick.py", train_seconds=0)
-    with pytest.raises(SystemExit, match="not found"):
+    with pytest.raises(ConfigError, match="not found"):
         common.load_setup("experiments/configs/missing.py")
     with pytest.raises(ValueError, match="unknown variant"):
         common.variant(setup, "transformer")

@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import box_world
+
 from dogm_jax import geometry
 from dogm_jax.filter import forecast, init, run, velocity_field
 

@@ -5,8 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import box_world
+
 from dogm_jax.filter import FilterParams, draw_step_noise, init, reference, run, step, step_with_noise
 from dogm_jax.grid import GridSpec
 

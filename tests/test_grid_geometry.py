@@ -57,28 +57,40 @@ def test_box_mask_area_and_orientation():
     assert rows.min() == 60 and rows.max() == 99 and cols.min() == 120 and cols.max() == 139
     # Clockwise winding gives the same mask; invalid polygons give none.
     cw = geometry.box_corners(boxes)[:, ::-1]
-    np.testing.assert_array_equal(np.asarray(geometry.convex_polygon_masks(grid, cw)), np.asarray(masks))
+    np.testing.assert_array_equal(np.asarray(geometry.polygon_masks(grid, cw)), np.asarray(masks))
     none = geometry.box_masks(grid, boxes, valid=jnp.array([False, True]))
     assert not bool(none[0].any()) and bool(none[1].any())
 
 
 def test_polygon_mask_handles_a_non_convex_polygon_and_padding():
     grid = GridSpec(-5.0, 5.0, -5.0, 5.0, 0.1)
-    # An L shape: the square [0,4]x[0,4] minus [2,4]x[2,4]; area 12 m^2. Padded with 2 vertices.
-    l_shape = jnp.array([[0, 0], [4, 0], [4, 2], [2, 2], [2, 4], [0, 4], [9, 9], [9, 9]], jnp.float32)
-    valid = jnp.array([True] * 6 + [False] * 2)
-    mask = np.asarray(geometry.polygon_mask(grid, l_shape, valid))
+    # An L shape: the square [0,4]x[0,4] minus [2,4]x[2,4]; area 12 m^2. Padded by repeating the last vertex.
+    l_shape = jnp.array([[0, 0], [4, 0], [4, 2], [2, 2], [2, 4], [0, 4], [0, 4], [0, 4]], jnp.float32)
+    mask = np.asarray(geometry.polygon_masks(grid, l_shape[None])[0])
     assert mask.sum() * 0.01 == pytest.approx(12.0, rel=0.03)
     inside_notch = np.asarray(grid.flat_index(jnp.array([[3.0, 3.0], [1.0, 3.0], [3.0, 1.0]]))[0])
     assert mask.reshape(-1)[inside_notch].tolist() == [False, True, True]
+    np.testing.assert_array_equal(geometry.polygons_mask(grid, [np.asarray(l_shape)]), mask)
 
 
-def test_se3_inverse_and_relative_pose():
-    pose = geometry.se2_to_se3(jnp.array([3.0, -2.0, 0.7]), z=1.8)
-    pts = jax.random.normal(jax.random.key(0), (10, 3))
-    back = geometry.transform_points(geometry.invert_se3(pose), geometry.transform_points(pose, pts))
-    np.testing.assert_allclose(np.asarray(back), np.asarray(pts), atol=1e-5)
-    frame = jnp.array([10.0, 5.0, np.pi / 2])
-    rel = geometry.relative_pose2(frame, jnp.array([[10.0, 7.0, np.pi / 2], [9.0, 5.0, 0.0]]))
-    # 2 m along the frame's heading (+y world); -x world is the frame's left: 1 m left.
-    np.testing.assert_allclose(np.asarray(rel), [[2.0, 0.0, 0.0], [0.0, 1.0, -np.pi / 2]], atol=1e-5)
+def test_one_rasteriser_host_and_jit_forms_agree_with_matplotlib():
+    """The host form, the jitted form and matplotlib's point-in-path test (the rule the dataset
+    was first built with) decide every cell the same, on random polygons and on grid-aligned
+    boxes whose edges and corners pass exactly through cell centres."""
+    from matplotlib.path import Path
+
+    grid = GridSpec(-8.0, 8.0, -8.0, 8.0, 0.25)
+    rng = np.random.default_rng(0)
+    angles = np.sort(rng.uniform(0, 2 * np.pi, (20, 9)), axis=1)
+    radii = rng.uniform(1.0, 6.0, (20, 9))
+    polygons = [np.stack([r * np.cos(a), r * np.sin(a)], -1) + rng.uniform(-2, 2, 2) for r, a in zip(radii, angles)]
+    # Edges at x = 0.125 + k/4 run through cell centres: the boundary decisions must match too.
+    polygons += [geometry.box_corners(np.array([0.125, 0.125, 0.0, 2.5, 1.5]), xp=np),
+                 np.array([[-2.375, 3.125], [1.625, 3.125], [1.625, 0.125], [-0.375, -1.875]])]  # exact in float32
+    x, y = np.broadcast_arrays(*grid.cell_centers(xp=np))
+    jitted = np.asarray(jax.jit(lambda p: geometry.polygon_masks(grid, p))(np.stack([p[:4] for p in polygons[-2:]])))
+    for i, polygon in enumerate(polygons):
+        expected = Path(polygon).contains_points(np.stack([x.ravel(), y.ravel()], -1)).reshape(grid.shape)
+        np.testing.assert_array_equal(geometry.polygons_mask(grid, [polygon]), expected, err_msg=f"polygon {i}")
+        if i >= len(polygons) - 2:
+            np.testing.assert_array_equal(jitted[i - len(polygons) + 2], expected, err_msg=f"box {i} under jit")

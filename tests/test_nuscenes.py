@@ -5,12 +5,12 @@ import math
 
 import numpy as np
 import pytest
+from nuscenes_tiny import LOCATION, POLE_XY, VERSION, write_tiny_nuscenes
 
 from dogm_jax.data import nuscenes, raster
 from dogm_jax.data.frames import filter_input, world_to_frame
-from dogm_jax.data.source import validate_scene
 from dogm_jax.grid import GridSpec
-from nuscenes_tiny import LOCATION, POLE_XY, VERSION, write_tiny_nuscenes
+from dogm_jax.scene import validate_scene
 
 
 @pytest.fixture(scope="module")

@@ -7,13 +7,14 @@ import pytest
 from matplotlib.path import Path
 
 from dogm_jax import geometry
-from dogm_jax.data.source import validate_scene
 from dogm_jax.data.frames import boxes_to_frame, filter_input, points_to_frame, world_to_frame
 from dogm_jax.filter import FilterParams, dominance_counts, init, run
 from dogm_jax.grid import GridSpec
+from dogm_jax.scene import validate_scene
 from dogm_jax.sim.lidar import LidarSpec
 from dogm_jax.sim.scene import SimConfig, SimSource
 from dogm_jax.sim.traffic import SCENE_TYPES
+
 
 def box_corners(box):
     return geometry.box_corners(box, xp=np)
@@ -164,7 +165,7 @@ def test_filter_on_a_simulated_street():
     buildings = np.zeros(grid.shape, bool)
     for fp, n, category in zip(last.objects.footprint, last.objects.num_vertices, last.objects.category):
         if category == "building":
-            buildings |= np.asarray(geometry.polygon_mask(grid, points_to_frame(to_grid, fp[:n])))
+            buildings |= np.asarray(geometry.polygon_masks(grid, points_to_frame(to_grid, fp[:n])[None])[0])
     (n_moving, moving_dynamic, _), (n_parked, _, parked_static), (n_building, _, building_static) = (
         dominance_counts(final, region) for region in (movers, parked, buildings))
     print(f"moving vehicles: {n_moving} cells, dynamic-dominant {moving_dynamic / n_moving:.2f}; parked cars: "

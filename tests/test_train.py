@@ -15,15 +15,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import TINY
 from flax import nnx
 
-from conftest import TINY
-from experiments.configs import notebook
+from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.models import layers
 from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
-from dogm_jax.train import losses, step as steps
+from dogm_jax.train import losses
+from dogm_jax.train import step as steps
 from dogm_jax.train.checkpoint import Checkpointer
-from dogm_jax.train.loop import ExperimentConfig, NonFiniteLossError, TrainConfig, train
+from dogm_jax.train.loop import NonFiniteLossError, train
+from experiments.configs import notebook
 
 TINY_MODEL = notebook.get_config("tiny").model
 
@@ -100,10 +102,10 @@ def test_gradients_are_finite_and_a_tiny_batch_is_overfit():
     tx = optax.adam(3e-3)
     graphdef, state = steps.create_state(TINY_MODEL, tx, seed=0)
     batch = random_batch(np.random.default_rng(2), batch=2, density=0.05)
-    grads = jax.grad(lambda p: steps._loss(p, graphdef, batch, jnp.zeros((2, 8)), steps.LossConfig(), "train")[0])(state.params)
+    grads = jax.grad(lambda p: steps._loss(p, graphdef, batch, jnp.zeros((2, 8)), TINY_MODEL, steps.LossConfig(), "train")[0])(state.params)
     leaves = jax.tree.leaves(grads)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves) and any(float(jnp.abs(g).max()) > 0 for g in leaves)
-    step = steps.jit_train_step(graphdef, tx, TINY_MODEL.latent_dim)
+    step = steps.jit_train_step(graphdef, tx, TINY_MODEL)
     first = None
     for _ in range(150):
         state, metrics = step(state, batch)
@@ -119,7 +121,7 @@ def test_same_seed_same_model_and_step():
     results = []
     for seed in (0, 0, 1):
         graphdef, state = steps.create_state(TINY_MODEL, tx, seed=seed)
-        state, metrics = steps.jit_train_step(graphdef, tx, TINY_MODEL.latent_dim)(state, batch)
+        state, metrics = steps.jit_train_step(graphdef, tx, TINY_MODEL)(state, batch)
         results.append((jax.tree.leaves(state.params), float(metrics["loss"])))
     assert results[0][1] == results[1][1]
     assert all(jnp.array_equal(a, b) for a, b in zip(results[0][0], results[1][0]))
@@ -145,12 +147,12 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent("""
              "y": (rng.uniform(size=(B, 6, 32, 32, 1)) > 0.9).astype(np.float32),
              "index": np.arange(B, dtype=np.int64) + 10}
     assert jax.device_count() == 2
-    single, m1 = S.jit_train_step(graphdef, tx, cfg.latent_dim)(jax.tree.map(jnp.copy, state), batch)
+    single, m1 = S.jit_train_step(graphdef, tx, cfg)(jax.tree.map(jnp.copy, state), batch)
     replicated = jax.tree.map(lambda a: jnp.stack([a, a]), state)
     split = jax.tree.map(lambda a: a.reshape((2, B // 2) + a.shape[1:]), batch)
-    pmapped, m2 = S.pmap_train_step(graphdef, tx, cfg.latent_dim)(replicated, split)
+    pmapped, m2 = S.pmap_train_step(graphdef, tx, cfg)(replicated, split)
     mesh = S.data_mesh()
-    sharded, m3 = S.sharded_train_step(graphdef, tx, cfg.latent_dim, mesh)(S.replicate(jax.tree.map(jnp.copy, state), mesh),
+    sharded, m3 = S.sharded_train_step(graphdef, tx, cfg, mesh)(S.replicate(jax.tree.map(jnp.copy, state), mesh),
                                                                           S.shard_batch(batch, mesh))
     a = jax.tree.leaves(single.params)
     b = [x[0] for x in jax.tree.leaves(pmapped.params)]
@@ -165,9 +167,9 @@ def test_pmap_sharded_jit_and_single_device_give_the_same_parameters():
     result = subprocess.run([sys.executable, "-c", DATA_PARALLEL_SCRIPT], capture_output=True, text=True, env=env,
                             cwd=pathlib.Path(__file__).parent.parent, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
-    line = next(l for l in result.stdout.splitlines() if l.startswith("MAXDIFF"))
+    line = next(text for text in result.stdout.splitlines() if text.startswith("MAXDIFF"))
     pmap_diff, sharded_diff = (float(v) for v in line.split()[1:])
-    losses_line = next(l for l in result.stdout.splitlines() if l.startswith("LOSS")).split()[1:]
+    losses_line = next(text for text in result.stdout.splitlines() if text.startswith("LOSS")).split()[1:]
     print(line, losses_line)
     assert pmap_diff < 1e-5 and sharded_diff < 1e-5
     assert max(float(v) for v in losses_line) - min(float(v) for v in losses_line) < 1e-5

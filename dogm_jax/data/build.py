@@ -6,7 +6,7 @@ t+0.0, 0.5, ... 2.5 s; windows do not overlap (a new one every 3.5 s), and the f
 its own grid frame: the ego pose at its first input frame (heading up; the filter's `GridSpec`,
 10 m behind / 50 m ahead / +-30 m by default).
 
-Stored per sequence (``h x w`` = the network grid; see `FIELDS` for dtypes and encodings):
+Stored per sequence (``h x w`` = the network grid; see `dogm_jax.data.schema.FIELDS` for dtypes and encodings):
 
 - ``dogm`` (10, h, w, 3): input DOGM images [unknown, dynamic, static], area-resized;
 - ``semantics`` (2, 10, h, w): vehicle labels on occupied cells, source 0 = annotations,
@@ -36,7 +36,6 @@ build, with the same bytes as an uninterrupted one. ``manifest.json`` is written
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import pathlib
@@ -56,32 +55,13 @@ from dogm_jax.data.frames import (
     world_to_frame,
 )
 from dogm_jax.data.nuscenes import NuScenesConfig, NuScenesSource, split_scene_names
+from dogm_jax.data.schema import FIELDS, SCHEMA_VERSION, file_sha256
 from dogm_jax.data.semantics import DetectorConfig
-from dogm_jax.data.source import OBJECT_CLASSES, Scene, SceneSource
 from dogm_jax.filter import FilterParams, FilterState, init, run
 from dogm_jax.grid import GridSpec
+from dogm_jax.scene import OBJECT_CLASSES, Scene, SceneSource
 from dogm_jax.sim.scene import SimConfig
 
-SCHEMA_VERSION = 1
-
-# name -> (dtype, encoding). Shapes are in the module docstring; probabilities are stored as
-# uint8 round(p * 255); binary masks as uint8 0/1.
-FIELDS = {
-    "dogm": ("uint8", "p*255"),
-    "semantics": ("uint8", "p*255"),
-    "map": ("uint8", "p*255"),
-    "target_perceived": ("uint8", "0/1"),
-    "target_all": ("uint8", "0/1"),
-    "future_dogm": ("uint8", "p*255"),
-    "drivable": ("uint8", "0/1"),
-    "other": ("uint8", "0/1"),
-    "vehicle_id": ("int64", "instance id, -1 = padding"),
-    "vehicle_box": ("float32", "(cx, cy, yaw, length, width, height) grid frame per target time"),
-    "vehicle_present": ("uint8", "0/1 per target time"),
-    "vehicle_perceived": ("uint8", "0/1"),
-    "vehicle_dynamic": ("uint8", "0/1 moving at the present frame"),
-}
-SEMANTIC_SOURCES = ("annotations", "detector")
 SOURCES = ("sim", "nuscenes")
 
 
@@ -241,7 +221,7 @@ class WindowStats:
 
 def box_perceived(grid: GridSpec, occupied, box) -> bool:
     """Whether any cell of ``box`` (grid frame, centre rule) is occupied in ``occupied`` ``(H, W)``."""
-    return bool(np.asarray(occupied)[raster.polygon_cells(grid, geometry.box_corners(box, xp=np))].any())
+    return bool(np.asarray(occupied)[geometry.polygon_cells(grid, geometry.box_corners(box, xp=np))].any())
 
 
 class FilteredWindow(NamedTuple):
@@ -327,8 +307,8 @@ def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.ran
     for k in range(config.input_frames):
         frame = scene.frames[first + k]
         boxes = boxes_to_frame(to_grid, frame.vehicles.box)
-        truth = raster.boxes_mask(grid, boxes)
-        detected = raster.boxes_mask(grid, boxes_to_frame(to_grid, semantics.detect_vehicles(frame, config.detector, rng)))
+        truth = geometry.boxes_mask(grid, boxes)
+        detected = geometry.boxes_mask(grid, boxes_to_frame(to_grid, semantics.detect_vehicles(frame, config.detector, rng)))
         stats.detector_intersection += int(np.count_nonzero(truth & detected))
         stats.detector_union += int(np.count_nonzero(truth | detected))
         stats.detector_positive += int(np.count_nonzero(detected))
@@ -360,8 +340,8 @@ def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.ran
         boxes = boxes_to_frame(to_grid, frame.vehicles.box)
         ego = boxes_to_frame(to_grid, frame.ego_box)
         keep = np.array([int(v) in perceived_ids for v in frame.vehicles.instance_id], bool)
-        target_perceived[j] = raster.boxes_mask(net, np.concatenate([boxes[keep], ego]))
-        target_all[j] = raster.boxes_mask(net, np.concatenate([boxes, ego]))
+        target_perceived[j] = geometry.boxes_mask(net, np.concatenate([boxes[keep], ego]))
+        target_all[j] = geometry.boxes_mask(net, np.concatenate([boxes, ego]))
         for vid, box in zip(frame.vehicles.instance_id, boxes):
             if int(vid) in slot:
                 vehicle_box[slot[int(vid)], j] = box
@@ -369,7 +349,7 @@ def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.ran
         objects = frame.objects
         chosen = [points_to_frame(to_grid, fp[:n]) for fp, n, c in zip(objects.footprint, objects.num_vertices, objects.category)
                   if c in config.other_categories]
-        other[j] = raster.polygons_mask(net, chosen)
+        other[j] = geometry.polygons_mask(net, chosen)
 
     vehicle_id = np.full((config.max_vehicles,), -1, np.int64)
     vehicle_id[: len(ids)] = ids
@@ -404,6 +384,36 @@ def window_key_and_rng(config: BuildConfig, scene_index: int, window_index: int)
     return jax.random.key(int(seed.generate_state(1)[0] % (2**31))), np.random.default_rng(seed.spawn(1)[0])
 
 
+class WindowReplay:
+    """The filter's state at a stored window's present, recomputed exactly as the build made it.
+
+    For predictors that start from the filter itself (`dogm_jax.filter.forecast`): the scene is
+    reloaded from the config's source and the window refiltered with the build's key, without
+    its future frames. Scenes are cached one at a time (a split's windows of a scene are
+    consecutive).
+    """
+
+    def __init__(self, config: BuildConfig):
+        self.config = config
+        self.source = make_source(config)
+        self._names = list(self.source.scene_names())
+        self._scene: tuple[str, Scene] | None = None
+
+    def present_state(self, scene_name: str, first: int) -> tuple[FilterState, float]:
+        """``(state, dt)``: the filter state at the last input frame of the window that starts at
+        input frame ``first`` of ``scene_name``, and the seconds between targets after it."""
+        config = self.config
+        if self._scene is None or self._scene[0] != scene_name:
+            self._scene = (scene_name, materialize(self.source.load_scene(scene_name)))
+        scene = self._scene[1]
+        window = window_starts(len(scene), config).index(first)
+        key, _ = window_key_and_rng(config, self._names.index(scene_name), window)
+        present = filter_window(scene, first, config, key, with_future=False).present
+        now = first + config.input_frames - 1
+        dt = scene.frames[now + config.target_step_frames].timestamp_s - scene.frames[now].timestamp_s
+        return present, float(dt)
+
+
 def make_source(config: BuildConfig) -> SceneSource:
     """The scene source the config names (the simulator: its scenes in split order, train then val;
     nuScenes: every scene of the version)."""
@@ -424,15 +434,6 @@ def split_scenes(config: BuildConfig, source: SceneSource) -> dict[str, list[str
                 for split, name in (("train", n.train_split), ("val", n.val_split))}
     return {"train": names[: config.num_train_scenes],
             "val": names[config.num_train_scenes : config.num_train_scenes + config.num_val_scenes]}
-
-
-def file_sha256(path: pathlib.Path) -> str:
-    """SHA-256 hex digest of a file (read in 1 MiB blocks)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _shard_complete(path: pathlib.Path) -> dict | None:

@@ -11,7 +11,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from dogm_jax.data.source import Frame
+from dogm_jax.scene import Frame
 
 
 def world_to_frame(origin_pose) -> np.ndarray:

@@ -22,14 +22,13 @@ import threading
 
 import numpy as np
 
-from dogm_jax.data import raster
-from dogm_jax.data.build import FIELDS, SCHEMA_VERSION, SEMANTIC_SOURCES, file_sha256
+from dogm_jax import geometry
+from dogm_jax.data.schema import FIELDS, SCHEMA_VERSION, SEMANTIC_SOURCES, TARGETS, file_sha256
+from dogm_jax.errors import DogmError
 from dogm_jax.grid import GridSpec
 
-TARGETS = ("perceived", "all")
 
-
-class DatasetError(ValueError):
+class DatasetError(DogmError):
     """A dataset on disk is missing, corrupt or of another schema (the message names the fix)."""
 
 
@@ -116,7 +115,7 @@ class SequenceDataset:
         return shard, int(index - self._offsets[shard])
 
     def raw(self, index: int, fields=None) -> dict[str, np.ndarray]:
-        """Sequence ``index`` as stored (uint8 encodings, see `dogm_jax.data.build.FIELDS`); only
+        """Sequence ``index`` as stored (uint8 encodings, see `dogm_jax.data.schema.FIELDS`); only
         ``fields`` (names) if given, so that scanning a split for a flag reads just that flag."""
         shard, position = self._locate(index)
         arrays = self._shard(shard)
@@ -237,5 +236,5 @@ def vehicle_masks(sample: dict, grid: GridSpec) -> np.ndarray:
     for v in range(count):
         for t in range(boxes.shape[1]):
             if present[v, t]:
-                masks[v, t] = raster.boxes_mask(grid, boxes[v, t][None])
+                masks[v, t] = geometry.boxes_mask(grid, boxes[v, t][None])
     return masks

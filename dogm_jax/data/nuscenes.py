@@ -1,7 +1,7 @@
 """A native nuScenes reader: a `SceneSource` over ``<dataroot>/<version>/*.json`` (no devkit).
 
     source = NuScenesSource("/data/nuscenes", "v1.0-mini", split="mini_train")
-    scene = source.load_scene("scene-0061")          # a dogm_jax.data.source.Scene
+    scene = source.load_scene("scene-0061")          # a dogm_jax.scene.Scene
 
 What it reads (the public format; see ``shared/notes/nuscenes.md``):
 
@@ -50,7 +50,8 @@ from typing import Sequence
 import numpy as np
 
 from dogm_jax import geometry
-from dogm_jax.data.source import Annotations, Frame, Objects, Scene, VectorMap
+from dogm_jax.errors import DogmError
+from dogm_jax.scene import Annotations, Frame, Objects, Scene, VectorMap
 
 CATEGORY_MAP = {
     "vehicle.car": ("vehicle", "car"),
@@ -107,7 +108,7 @@ class NuScenesConfig:
     cache_dir: str = ""
 
 
-class NuScenesError(ValueError):
+class NuScenesError(DogmError):
     """A nuScenes folder is missing something the reader needs (the message names it)."""
 
 
@@ -210,8 +211,9 @@ class SceneRecord:
 def _table_dir(dataroot, version) -> pathlib.Path:
     root = pathlib.Path(dataroot)
     if not root.is_dir():
-        raise NuScenesError(f"nuScenes dataroot {root} is not a folder; point dataroot at the folder that holds "
-                            f"{version}/, samples/, sweeps/ and maps/")
+        raise NuScenesError(f"nuScenes dataroot {root} is not a folder; set NUSCENES_DATAROOT (which "
+                            f"experiments/configs/nuscenes.py reads) or --set data.nuscenes.dataroot=DIR to the folder that "
+                            f"holds {version}/, samples/, sweeps/ and maps/")
     tables = root / version
     if not tables.is_dir():
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))

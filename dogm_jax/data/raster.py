@@ -1,8 +1,6 @@
-"""Host-side rasterisation onto a `GridSpec` (NumPy): polygons, boxes, polylines, the map raster,
-and area-preserving resizing.
+"""The map raster and area-preserving resizing (host side, NumPy).
 
-Rule for every binary raster: a cell is set when its *centre* lies inside the shape (the same rule
-as the jittable `dogm_jax.geometry` masks, which serve code inside `jit`). Shapes are rasterised
+Binary shapes go through `dogm_jax.geometry`'s one rasteriser (cell centre inside). Shapes are rasterised
 directly at the resolution they are needed at (filter grid or network grid) rather than resampled,
 so a box stays a box at any size. Probability images are resized with `area_resize`, which
 averages exactly the source area under each output cell (mass is preserved).
@@ -11,64 +9,11 @@ averages exactly the source area under each output cell (mass is preserved).
 from __future__ import annotations
 
 import numpy as np
-from matplotlib.path import Path
 
 from dogm_jax import geometry
 from dogm_jax.data.frames import points_to_frame
-from dogm_jax.data.source import VectorMap
 from dogm_jax.grid import GridSpec
-
-
-def polygon_cells(grid: GridSpec, polygon) -> tuple[np.ndarray, np.ndarray]:
-    """``(rows, cols)`` of the cells whose centres lie inside a simple polygon ``(V, 2)`` (grid frame)."""
-    polygon = np.asarray(polygon, np.float64)
-    row_f, col_f = grid.cell_of(polygon)
-    r0, r1 = max(int(np.floor(row_f.min())), 0), min(int(np.ceil(row_f.max())), grid.rows - 1)
-    c0, c1 = max(int(np.floor(col_f.min())), 0), min(int(np.ceil(col_f.max())), grid.cols - 1)
-    if r0 > r1 or c0 > c1:
-        return np.zeros((0,), np.int64), np.zeros((0,), np.int64)
-    rows, cols = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
-    centers = np.stack([grid.x_max_m - (rows + 0.5) * grid.resolution_m, grid.y_max_m - (cols + 0.5) * grid.resolution_m], -1)
-    inside = Path(polygon).contains_points(centers.reshape(-1, 2)).reshape(rows.shape)
-    return rows[inside], cols[inside]
-
-
-def polygons_mask(grid: GridSpec, polygons) -> np.ndarray:
-    """``(H, W)`` bool union of polygons (each ``(V, 2)``, grid frame)."""
-    mask = np.zeros(grid.shape, bool)
-    for polygon in polygons:
-        mask[polygon_cells(grid, polygon)] = True
-    return mask
-
-
-def boxes_mask(grid: GridSpec, boxes) -> np.ndarray:
-    """``(H, W)`` bool union of boxes ``(K, >=5)`` (grid frame)."""
-    boxes = np.asarray(boxes, np.float64)
-    if boxes.size == 0:
-        return np.zeros(grid.shape, bool)
-    return polygons_mask(grid, geometry.box_corners(boxes.reshape(-1, boxes.shape[-1]), xp=np))
-
-
-def polyline_mask(grid: GridSpec, lines, width_m: float) -> np.ndarray:
-    """``(H, W)`` bool: cells within ``width_m / 2`` of any polyline segment (lines ``(L, 2)``)."""
-    mask = np.zeros(grid.shape, bool)
-    for line in lines:
-        for quad in _segment_quads(np.asarray(line, np.float64), 0.5 * width_m):
-            mask[polygon_cells(grid, quad)] = True
-    return mask
-
-
-def _segment_quads(line, half_width):
-    """One rectangle ``(4, 2)`` per segment of a polyline, slightly extended to close the joints."""
-    d = np.diff(line, axis=0)
-    length = np.linalg.norm(d, axis=1)
-    keep = length > 1e-9
-    a, d, length = line[:-1][keep], d[keep], length[keep]
-    u = d / length[:, None]
-    n = np.stack([-u[:, 1], u[:, 0]], -1) * half_width
-    a = a - u * half_width
-    b = a + d + 2 * u * half_width
-    return np.stack([a + n, a - n, b - n, b + n], 1)
+from dogm_jax.scene import VectorMap
 
 
 def direction_code(heading_rad) -> np.ndarray:
@@ -95,19 +40,19 @@ def map_raster(grid: GridSpec, vector_map: VectorMap, world_to_grid, line_width_
       world_to_grid: ``(4, 4)`` world -> grid frame transform.
     """
     raster = np.zeros(grid.shape + (3,), np.float32)
-    raster[..., 0] = polygons_mask(grid, [points_to_frame(world_to_grid, p) for p in vector_map.drivable_area])
+    raster[..., 0] = geometry.polygons_mask(grid, [points_to_frame(world_to_grid, p) for p in vector_map.drivable_area])
     lines = [points_to_frame(world_to_grid, line) for line in (*vector_map.lane_dividers, *vector_map.road_edges)]
-    raster[..., 1] = polyline_mask(grid, lines, max(line_width_m, 1.5 * grid.resolution_m))
+    raster[..., 1] = geometry.polyline_mask(grid, lines, max(line_width_m, 1.5 * grid.resolution_m))
     rotation = np.arctan2(world_to_grid[1, 0], world_to_grid[0, 0])
     for line, heading in zip(vector_map.lane_centerlines, vector_map.lane_headings):
         local = points_to_frame(world_to_grid, line)
         if not _near_grid(grid, local, lane_half_width_m):
             continue
         # Per segment: the heading at its start vertex.
-        quads = _segment_quads(local, lane_half_width_m)
+        quads = geometry.segment_quads(local, lane_half_width_m)
         codes = direction_code(np.asarray(heading)[:-1][np.linalg.norm(np.diff(local, axis=0), axis=1) > 1e-9] + rotation)
         for quad, code in zip(quads, codes):
-            raster[..., 2][polygon_cells(grid, quad)] = code
+            raster[..., 2][geometry.polygon_cells(grid, quad)] = code
     return raster
 
 

@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from dogm_jax.data.source import Frame
+from dogm_jax.scene import Frame
 
 SEMANTIC_RULES = ("static_or_dynamic", "occupied")
 

@@ -4,8 +4,9 @@ A *predictor* is a function ``predict(batch) -> {"vehicles": (B, 5, h, w), ...}`
 occupancy probabilities at t+0.5 ... t+2.5 s for a loader batch (`SequenceDataset.batches`),
 plus optional scalars (a validation loss) that `run_evaluation` averages over sequences.
 
-- `trained_predictor`: a trained forecaster (the present distribution's mean) or OGM predictor
-  (its DOGM forecast, turned into vehicles by `postprocess.ogm_to_vehicles`).
+Trained models become predictors in `dogm_jax.train.predict.trained_predictor` (this module
+knows nothing of models or training). The non-learned ones are here:
+
 - `persistence_predictor`: the last input DOGM frame held for 2.5 s (then post-processed).
 - `filter_forecast_predictor`: the DOGM filter's own forward prediction (`filter.forecast`): the
   filter is rerun over the window's frames from the dataset's scene source (same keys as the
@@ -18,52 +19,19 @@ plus optional scalars (a validation loss) that `run_evaluation` averages over se
 
 from __future__ import annotations
 
-import functools
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dogm_jax.data import build, raster
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval import metrics
-from dogm_jax.eval.postprocess import ogm_to_vehicles
+from dogm_jax.eval.postprocess import dogm_to_vehicles
 from dogm_jax.filter import forecast
 from dogm_jax.grid import GridSpec
-from dogm_jax.models import ModelConfig
-from dogm_jax.models.ogm import OGMConfig
-from dogm_jax.train import step as steps
 
 Predict = Callable[[dict], dict]
-
-
-def dogm_to_vehicles(dogm, batch: dict, grid: GridSpec):
-    """`ogm_to_vehicles` with the masks of a loader batch; dogm ``(B, 5, h, w, 3)`` at t+0.5 ...."""
-    return ogm_to_vehicles(dogm, batch["drivable"], batch["other"][:, 1:], batch["target_all"][:, 1:],
-                           resolution_m=grid.resolution_m)
-
-
-def make_eval_fn(graphdef, loss_config: steps.LossConfig):
-    """The jitted `steps.eval_step`: ``fn(state, model_batch) -> (probabilities, loss parts)``."""
-    return jax.jit(functools.partial(steps.eval_step, graphdef=graphdef, loss_config=loss_config))
-
-
-def trained_predictor(model_config: ModelConfig, graphdef, state: steps.TrainState, grid: GridSpec,
-                      loss_config: steps.LossConfig = steps.LossConfig(), eval_fn=None) -> Predict:
-    """A trained model as a predictor; also reports its validation ``loss``."""
-    eval_fn = eval_fn or make_eval_fn(graphdef, loss_config)
-    keys = steps.batch_keys(model_config)
-
-    def predict(batch):
-        probabilities, parts = eval_fn(state, {k: batch[k] for k in keys})
-        if isinstance(model_config, OGMConfig):
-            vehicles = dogm_to_vehicles(probabilities, batch, grid)
-        else:
-            vehicles = probabilities[:, 1:, ..., 0]
-        return {"vehicles": vehicles, "loss": parts["loss"]}
-
-    return predict
 
 
 def persistence_predictor(grid: GridSpec, n_future: int = 5) -> Predict:
@@ -82,23 +50,12 @@ def filter_forecast_predictor(dataset: SequenceDataset, config: build.BuildConfi
     config: the dataset's `BuildConfig` (`build_config_of(dataset)`); its scene source must be
     available (the simulator always is).
     """
-    source = build.make_source(config)
-    names = list(source.scene_names())
-    cached: dict[str, object] = {}
+    replay = build.WindowReplay(config)
     size = config.network_grid.shape
 
     def future_dogm(index: int):
-        name, first = dataset.window(index)
-        if name not in cached:
-            cached.clear()  # one scene at a time (windows of a scene are consecutive)
-            cached[name] = build.materialize(source.load_scene(name))
-        scene = cached[name]
-        window = build.window_starts(len(scene), config).index(first)
-        key, _ = build.window_key_and_rng(config, names.index(name), window)
-        present = build.filter_window(scene, first, config, key, with_future=False).present
-        present_index = first + config.input_frames - 1
-        dt = scene.frames[present_index + config.target_step_frames].timestamp_s - scene.frames[present_index].timestamp_s
-        images = forecast(present, config.filter, dt=float(dt), num_steps=config.num_targets - 1, age=age)
+        present, dt = replay.present_state(*dataset.window(index))
+        images = forecast(present, config.filter, dt=dt, num_steps=config.num_targets - 1, age=age)
         return raster.area_resize(np.asarray(images), size)
 
     def predict(batch):

@@ -60,3 +60,10 @@ def ogm_to_vehicles(dogm, drivable, other, vehicles, resolution_m: float, radius
     near = dilate(jnp.asarray(vehicles) > 0, radius_m / resolution_m)
     keep = (jnp.asarray(drivable)[:, None] > 0) & ~(jnp.asarray(other) > 0) & near
     return jnp.where(keep, occupied, 0.0).astype(jnp.float32)
+
+
+def dogm_to_vehicles(dogm, batch: dict, grid):
+    """`ogm_to_vehicles` with the masks of a loader batch; dogm ``(B, 5, h, w, 3)`` at t+0.5 ...;
+    ``grid``: the batch's `GridSpec` (its resolution sets the 2 m rule in cells)."""
+    return ogm_to_vehicles(dogm, batch["drivable"], batch["other"][:, 1:], batch["target_all"][:, 1:],
+                           resolution_m=grid.resolution_m)

@@ -49,6 +49,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dogm_jax.checks import check_shape
 from dogm_jax.filter.params import FilterParams
 from dogm_jax.filter.sensor import Evidence, SensorDiagnostics, inverse_sensor_model
 
@@ -309,8 +310,19 @@ def resample(particles: Particles, num_particles: int, u0) -> Particles:
     return Particles(drawn[:, 0], drawn[:, 1], drawn[:, 2], drawn[:, 3], weight)
 
 
+_POINTS_HINT = "points are (x, y, z) in the sensor frame: keep the first 3 columns of (N, 4 or 5) nuScenes-style points"
+
+
+def check_scan(where: str, points, mask, sensor_pose):
+    """Trace-time shape checks of one scan's inputs (see `step`)."""
+    check_shape(where, "points", points, (None, 3), _POINTS_HINT)
+    check_shape(where, "mask", mask, (points.shape[0],), "one flag per point (True = a real return)")
+    check_shape(where, "sensor_pose", sensor_pose, (4, 4), "a 4x4 sensor -> grid transform")
+
+
 def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: FilterParams, noise: StepNoise):
     """One filter step with given random numbers. Deterministic; see `step`."""
+    check_scan("filter.step", points, mask, sensor_pose)
     evidence, sensor_diag = inverse_sensor_model(points, mask, sensor_pose, params)
     dt, dt_invalid = sanitize_dt(dt)
     pred = predict(state, dt, noise, params)
@@ -472,6 +484,11 @@ def run(state: FilterState, points, mask, sensor_poses, dts, params: FilterParam
     Returns:
       ``(final_state, StepOutput)`` with leading axis T on every output.
     """
+    check_shape("filter.run", "points", points, (None, None, 3), "(T, P, 3): " + _POINTS_HINT)
+    steps_, num_points = points.shape[:2]
+    check_shape("filter.run", "mask", mask, (steps_, num_points), "(T, P): one flag per point of each scan")
+    check_shape("filter.run", "sensor_poses", sensor_poses, (steps_, 4, 4), "(T, 4, 4): a pose per scan")
+    check_shape("filter.run", "dts", dts, (steps_,), "(T,): seconds since the previous scan")
     keys = jax.random.split(key, dts.shape[0])
 
     def body(carry, inputs):

@@ -1,19 +1,14 @@
-"""Forecasting models (Flax NNX): the paper's vehicle forecaster and the OGM -> OGM baselines."""
+"""Forecasting models (Flax NNX): the paper's vehicle forecaster and the OGM -> OGM baselines.
+
+Each model is registered here as a `ModelFamily` (see `dogm_jax.models.family`).
+"""
 
 from __future__ import annotations
 
-from flax import nnx
+from dogm_jax.models import forecaster, ogm
+from dogm_jax.models.family import ModelFamily, build_model, families, family_of, register
 
-from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
-from dogm_jax.models.ogm import OGMConfig, OGMPredictor
+register(forecaster.FAMILY)
+register(ogm.FAMILY)
 
-ModelConfig = ForecasterConfig | OGMConfig
-
-
-def build_model(config: ModelConfig, *, rngs: nnx.Rngs) -> Forecaster | OGMPredictor:
-    """The model a config describes (`Forecaster` or `OGMPredictor`)."""
-    if isinstance(config, ForecasterConfig):
-        return Forecaster(config, rngs=rngs)
-    if isinstance(config, OGMConfig):
-        return OGMPredictor(config, rngs=rngs)
-    raise TypeError(f"no model for a config of type {type(config).__name__}; use ForecasterConfig or OGMConfig")
+__all__ = ["ModelFamily", "build_model", "families", "family_of", "register"]

@@ -21,7 +21,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from dogm_jax.checks import check_shape
+from dogm_jax.models.family import ModelFamily
 from dogm_jax.models.layers import Bottleneck, ConvLSTMCell, Decoder, DistributionModule, Encoder, SpatialGRU
+from dogm_jax.models.losses import forecast_loss
 
 MODES = ("train", "mean", "sample")
 
@@ -178,6 +181,14 @@ class Forecaster(nnx.Module):
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        c, where = self.config, "Forecaster"
+        size = (c.grid_size, c.grid_size)
+        check_shape(where, "x", x, (None, c.input_frames, *size, 4), "(B, input_frames, H, W, 4): DOGM + semantics")
+        check_shape(where, "map_image", map_image, (x.shape[0], *size, 3), "(B, H, W, 3)")
+        if future_targets is not None:
+            check_shape(where, "future_targets", future_targets, (x.shape[0], 1 + c.n_future, *size, 1), "(B, 1 + n_future, H, W, 1)")
+        if noise is not None:
+            check_shape(where, "noise", noise, (x.shape[0], c.latent_dim), "(B, latent_dim) standard normals")
         present_state = self.encode(x, map_image)
         mu_p, log_sigma_p = self.present(present_state)
         out = {"present_mu": mu_p, "present_log_sigma": log_sigma_p}
@@ -204,3 +215,17 @@ def sample_futures(model: Forecaster, x, map_image, key, num_samples: int):
     return jnp.stack([jax.nn.sigmoid(model(x, map_image, mode="sample",
                                            noise=jax.random.normal(k, (x.shape[0], model.config.latent_dim)))["logits"])
                       for k in keys])
+
+
+def _loss(model: Forecaster, batch: dict, noise, loss_config, mode: str):
+    outputs = model(batch["x"], batch["map"], batch["y"], mode=mode, noise=noise)
+    loss, parts = forecast_loss(outputs, batch["y"], **loss_config._asdict())
+    return loss, parts, outputs["logits"]
+
+
+def _vehicles(probabilities, batch: dict, grid):
+    return probabilities[:, 1:, ..., 0]  # (B, 1 + n_future, H, W, 1): drop the present
+
+
+FAMILY = ModelFamily(name="forecaster", config_type=ForecasterConfig, module=Forecaster,
+                     batch_keys=("x", "map", "y", "index"), has_latent=True, loss=_loss, vehicles=_vehicles)

@@ -28,6 +28,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from dogm_jax.checks import check_shape
+from dogm_jax.eval.postprocess import dogm_to_vehicles
+from dogm_jax.models.family import ModelFamily
+from dogm_jax.models.losses import ogm_loss
+
 KINDS = ("predrnn", "taa_convlstm")
 
 
@@ -51,9 +56,6 @@ class OGMConfig:
     decouple_weight: float = 0.1
     attention_window: int = 3
     heads: int = 4
-
-    # OGM predictors have no latent variable (the trainer draws no noise for them).
-    latent_dim = 0
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -180,8 +182,8 @@ class OGMPredictor(nnx.Module):
     def __call__(self, frames):
         """Returns ``{"logits": (B, n_future, H, W, 3), "decoupling": ()}`` (decoupling 0 for TAA)."""
         c = self.config
-        if frames.shape[1] != c.input_frames or frames.shape[-1] != 3:
-            raise ValueError(f"OGMPredictor expects (B, {c.input_frames}, H, W, 3) DOGM frames, got {frames.shape}")
+        check_shape("OGMPredictor", "frames", frames, (None, c.input_frames, c.grid_size, c.grid_size, 3),
+                    "(B, input_frames, H, W, 3) DOGM frames [unknown, dynamic, static]")
         b = frames.shape[0]
         small = (b, c.grid_size // c.patch, c.grid_size // c.patch, c.hidden)
         zeros = jnp.zeros(small, frames.dtype)
@@ -210,3 +212,15 @@ class OGMPredictor(nnx.Module):
                 frame = frames[:, t + 1]
         decoupling = jnp.mean(jnp.stack(decoupling)) if decoupling else jnp.zeros((), frames.dtype)
         return {"logits": jnp.stack(outputs, axis=1), "decoupling": decoupling}
+
+
+def _loss(model: OGMPredictor, batch: dict, noise, loss_config, mode: str):
+    outputs = model(batch["x"][..., :3])  # DOGM frames in, the filter's future DOGM out
+    loss, parts = ogm_loss(outputs, batch["future_dogm"], pos_weight=loss_config.pos_weight,
+                           lambda_bce=loss_config.lambda_bce, decouple_weight=model.config.decouple_weight)
+    return loss, parts, outputs["logits"]
+
+
+FAMILY = ModelFamily(name="ogm", config_type=OGMConfig, module=OGMPredictor,
+                     batch_keys=("x", "future_dogm", "index"), has_latent=False, loss=_loss,
+                     vehicles=lambda probabilities, batch, grid: dogm_to_vehicles(probabilities, batch, grid))

@@ -1,6 +1,6 @@
 """The simulated data source: highway-env traffic + a static world + a ray-cast lidar.
 
-`SimSource` implements `dogm_jax.data.source.SceneSource`. Scene ``i`` of a source with seed
+`SimSource` implements `dogm_jax.scene.SceneSource`. Scene ``i`` of a source with seed
 ``s`` is drawn from ``SeedSequence([s, i])``: its scene type, traffic density, speeds, parked
 cars and clutter, the traffic itself and the lidar noise. The same seed gives bit-identical
 frames (on the same machine and library versions).
@@ -18,10 +18,10 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from dogm_jax.data.source import Annotations, Frame, Objects, Scene
+from dogm_jax import geometry
+from dogm_jax.scene import Annotations, Frame, Objects, Scene
 from dogm_jax.sim.lidar import LidarSpec, cast_scan
 from dogm_jax.sim.traffic import SCENE_TYPES, URBAN_SCENE_TYPES, TrafficConfig, TrafficRecord, simulate_traffic
-from dogm_jax import geometry
 from dogm_jax.sim.world import World, WorldConfig, build_world
 
 SENSOR_HEIGHT_M = 1.8  # LIDAR_TOP above the ground, at the ego's centre

@@ -118,7 +118,6 @@ class TrafficRecord:
 
 def _make_env(config: TrafficConfig):
     import gymnasium as gym
-
     import highway_env  # noqa: F401  (registers the environments)
 
     env_id, env_config = SCENE_TYPES[config.scene_type]

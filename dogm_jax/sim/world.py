@@ -29,9 +29,9 @@ import dataclasses
 import numpy as np
 
 from dogm_jax import geometry
-from dogm_jax.data.raster import polygon_cells
-from dogm_jax.data.source import VectorMap
+from dogm_jax.geometry import polygon_cells
 from dogm_jax.grid import GridSpec
+from dogm_jax.scene import VectorMap
 from dogm_jax.sim.traffic import LaneGeometry, true_runs
 
 _MAX_VERTICES = 8

@@ -33,9 +33,8 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from dogm_jax.models import ModelConfig, build_model
-from dogm_jax.models.ogm import OGMConfig, OGMPredictor
-from dogm_jax.train.losses import forecast_loss, ogm_loss
+from dogm_jax.models import build_model, family_of
+from dogm_jax.models.losses import LossConfig
 
 
 class TrainState(NamedTuple):
@@ -45,14 +44,6 @@ class TrainState(NamedTuple):
     opt_state: optax.OptState
     step: jax.Array  # () int32
     rng: jax.Array  # (2,) uint32 raw key data (checkpointable)
-
-
-class LossConfig(NamedTuple):
-    """The loss weights: BCE positive weight, lambda_b and lambda_k (the paper's 5, 1, 0.005)."""
-
-    pos_weight: float = 5.0
-    lambda_bce: float = 1.0
-    lambda_kl: float = 0.005
 
 
 def make_optimizer(learning_rate: float, *, grad_clip: float | None = None, weight_decay: float = 0.0,
@@ -68,7 +59,7 @@ def make_optimizer(learning_rate: float, *, grad_clip: float | None = None, weig
     return optax.chain(optax.clip_by_global_norm(grad_clip), adam) if grad_clip else adam
 
 
-def create_state(model_config: ModelConfig, tx: optax.GradientTransformation, seed: int):
+def create_state(model_config, tx: optax.GradientTransformation, seed: int):
     """``(graphdef, TrainState)``: a freshly initialised model (from ``seed``) and optimizer."""
     params_key, train_key = jax.random.split(jax.random.key(seed))
     model = build_model(model_config, rngs=nnx.Rngs(params=params_key))
@@ -82,36 +73,24 @@ def sample_noise(key, index, latent_dim: int):
     return jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(key, i), (latent_dim,)))(index)
 
 
-def batch_keys(model_config: ModelConfig) -> tuple[str, ...]:
-    """The loader fields a model's step reads (see `dogm_jax.data.loader.decode`)."""
-    if isinstance(model_config, OGMConfig):
-        return ("x", "future_dogm", "index")  # DOGM frames in, the filter's future DOGM out
-    return ("x", "map", "y", "index")
+def _loss(params, graphdef, batch, noise, model_config, loss_config: LossConfig, mode: str):
+    loss, parts, logits = family_of(model_config).loss(nnx.merge(graphdef, params), batch, noise, loss_config, mode)
+    return loss, (parts, logits)
 
 
-def _loss(params, graphdef, batch, noise, loss_config: LossConfig, mode: str):
-    model = nnx.merge(graphdef, params)
-    if isinstance(model, OGMPredictor):
-        outputs = model(batch["x"][..., :3])
-        loss, parts = ogm_loss(outputs, batch["future_dogm"], pos_weight=loss_config.pos_weight,
-                               lambda_bce=loss_config.lambda_bce, decouple_weight=model.config.decouple_weight)
-    else:
-        outputs = model(batch["x"], batch["map"], batch["y"], mode=mode, noise=noise)
-        loss, parts = forecast_loss(outputs, batch["y"], **loss_config._asdict())
-    return loss, (parts, outputs["logits"])
-
-
-def train_step(state: TrainState, batch: dict, *, graphdef, tx, latent_dim: int, loss_config: LossConfig = LossConfig(),
+def train_step(state: TrainState, batch: dict, *, graphdef, tx, model_config, loss_config: LossConfig = LossConfig(),
                axis_name=None):
-    """One optimisation step. batch: the `batch_keys` of the model (see the loader);
-    ``latent_dim``: the model's (`ForecasterConfig.latent_dim`; 0 for an `OGMPredictor`).
+    """One optimisation step. batch: the model family's ``batch_keys`` (see the loader);
+    ``model_config``: the model's config (its `dogm_jax.models.ModelFamily` gives the loss and
+    whether latent noise is drawn).
 
     Returns ``(new_state, metrics)`` with ``loss``, the loss parts (forecaster: ``bce``, ``kl``;
     OGM predictor: ``bce``, ``decoupling``) and ``grad_norm`` (scalars).
     """
     key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
-    noise = sample_noise(key, batch["index"], latent_dim)
-    (loss, (parts, _)), grads = jax.value_and_grad(_loss, has_aux=True)(state.params, graphdef, batch, noise, loss_config, "train")
+    noise = sample_noise(key, batch["index"], family_of(model_config).noise_dim(model_config))
+    (loss, (parts, _)), grads = jax.value_and_grad(_loss, has_aux=True)(state.params, graphdef, batch, noise, model_config,
+                                                                          loss_config, "train")
     metrics = {"loss": loss, **parts}
     if axis_name is not None:
         grads = jax.lax.pmean(grads, axis_name)
@@ -122,26 +101,26 @@ def train_step(state: TrainState, batch: dict, *, graphdef, tx, latent_dim: int,
     return TrainState(params, opt_state, state.step + 1, state.rng), metrics
 
 
-def eval_step(state: TrainState, batch: dict, *, graphdef, loss_config: LossConfig = LossConfig()):
+def eval_step(state: TrainState, batch: dict, *, graphdef, model_config, loss_config: LossConfig = LossConfig()):
     """Deterministic evaluation: the present distribution's mean.
 
     Returns ``(probabilities, {"loss", parts})``: a forecaster's ``(B, 6, H, W, 1)`` vehicle
     probabilities (loss: BCE of the mean forecast + lambda_k KL(future || present)), an OGM
     predictor's ``(B, 5, H, W, 3)`` DOGM images.
     """
-    loss, (parts, logits) = _loss(state.params, graphdef, batch, None, loss_config, "mean")
+    loss, (parts, logits) = _loss(state.params, graphdef, batch, None, model_config, loss_config, "mean")
     return jax.nn.sigmoid(logits), {"loss": loss, **parts}
 
 
-def jit_train_step(graphdef, tx, latent_dim: int, loss_config: LossConfig = LossConfig()):
+def jit_train_step(graphdef, tx, model_config, loss_config: LossConfig = LossConfig()):
     """(a) Single device: ``step(state, batch) -> (state, metrics)``."""
-    step = functools.partial(train_step, graphdef=graphdef, tx=tx, latent_dim=latent_dim, loss_config=loss_config)
+    step = functools.partial(train_step, graphdef=graphdef, tx=tx, model_config=model_config, loss_config=loss_config)
     return jax.jit(step, donate_argnums=0)
 
 
-def pmap_train_step(graphdef, tx, latent_dim: int, loss_config: LossConfig = LossConfig(), axis_name: str = "data"):
+def pmap_train_step(graphdef, tx, model_config, loss_config: LossConfig = LossConfig(), axis_name: str = "data"):
     """(b) pmap: state replicated with a leading device axis, batch ``(devices, B / devices, ...)``."""
-    step = functools.partial(train_step, graphdef=graphdef, tx=tx, latent_dim=latent_dim, loss_config=loss_config,
+    step = functools.partial(train_step, graphdef=graphdef, tx=tx, model_config=model_config, loss_config=loss_config,
                              axis_name=axis_name)
     return jax.pmap(step, axis_name=axis_name)
 
@@ -151,10 +130,10 @@ def data_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
 
 
-def sharded_train_step(graphdef, tx, latent_dim: int, mesh: Mesh, loss_config: LossConfig = LossConfig()):
+def sharded_train_step(graphdef, tx, model_config, mesh: Mesh, loss_config: LossConfig = LossConfig()):
     """(c) jit over a data mesh: ``step(state, batch)`` with the state replicated and the batch
     sharded on its leading axis (use `shard_batch` / `replicate`)."""
-    step = functools.partial(train_step, graphdef=graphdef, tx=tx, latent_dim=latent_dim, loss_config=loss_config)
+    step = functools.partial(train_step, graphdef=graphdef, tx=tx, model_config=model_config, loss_config=loss_config)
     replicated = NamedSharding(mesh, PartitionSpec())
     return jax.jit(step, out_shardings=(replicated, replicated), donate_argnums=0)
 

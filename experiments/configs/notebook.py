@@ -12,13 +12,13 @@ runs go to ``<root>/<size>/``.
 
 import dataclasses
 
+from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
 from dogm_jax.models.forecaster import ForecasterConfig
 from dogm_jax.sim.lidar import LidarSpec
 from dogm_jax.sim.scene import SimConfig
-from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 from experiments.configs import quick
 
 SIZES = ("tiny", "small", "large")

@@ -13,12 +13,12 @@ the 600 x 600 grid at 0.1 m, 2^18 particles, 256 x 256 network grid, 3.5 s windo
 
 import os
 
+from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.data.nuscenes import NuScenesConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.models.forecaster import ForecasterConfig
 from dogm_jax.models.ogm import OGMConfig
-from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 
 
 def get_config() -> ExperimentConfig:

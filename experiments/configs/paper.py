@@ -4,15 +4,15 @@ nuScenes has (700 train / 150 val). Model and training: the paper's. Hours on a 
 a GPU machine:
 
     python -m experiments.make_dataset --config experiments/configs/paper.py
-    python -m experiments.train --config experiments/configs/paper.py --workdir out/train/paper
+    python -m experiments.train --config experiments/configs/paper.py --out out/train/paper
 """
 
+from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.models.forecaster import ForecasterConfig
 from dogm_jax.models.ogm import OGMConfig
 from dogm_jax.sim.scene import SimConfig
-from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 
 
 def get_config() -> ExperimentConfig:

@@ -5,16 +5,16 @@ Data: 32 simulated scenes of 8 s (2 windows each: 48 train / 16 val sequences), 
 2-core CPU. Model: `ForecasterConfig.quick` (~0.5 M parameters). Training: about 10 minutes.
 
     python -m experiments.make_dataset --config experiments/configs/quick.py
-    python -m experiments.train --config experiments/configs/quick.py --workdir out/train/quick
+    python -m experiments.train --config experiments/configs/quick.py --out out/train/quick
 """
 
+from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
 from dogm_jax.models.forecaster import ForecasterConfig
 from dogm_jax.models.ogm import OGMConfig
 from dogm_jax.sim.scene import SimConfig
-from dogm_jax.train.loop import ExperimentConfig, TrainConfig
 
 
 def get_config() -> ExperimentConfig:

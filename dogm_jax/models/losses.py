@@ -3,6 +3,8 @@ BCE for the OGM baselines (plus PredRNN v2's decoupling term)."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -38,3 +40,11 @@ def ogm_loss(outputs: dict, future_dogm, *, pos_weight: float = 5.0, lambda_bce:
     ``decouple_weight`` times the decoupling term."""
     bce = weighted_bce(outputs["logits"], future_dogm, pos_weight)
     return lambda_bce * bce + decouple_weight * outputs["decoupling"], {"bce": bce, "decoupling": outputs["decoupling"]}
+
+
+class LossConfig(NamedTuple):
+    """The loss weights: BCE positive weight, lambda_b and lambda_k (the paper's 5, 1, 0.005)."""
+
+    pos_weight: float = 5.0
+    lambda_bce: float = 1.0
+    lambda_kl: float = 0.005

@@ -1,0 +1,223 @@
+"""Experiment configs: `TrainConfig`, `ExperimentConfig`, config files and ``--set`` overrides.
+
+A config file is a Python file with ``get_config()`` returning an `ExperimentConfig` (the
+dataset it builds / reads, the model, the training) and, for the comparison with OGM baselines,
+``ogm_model(kind)`` returning their `dogm_jax.models.ogm.OGMConfig`. The shipped ones live in
+``experiments/configs/``.
+
+    config = load_experiment("experiments/configs/quick.py", ["train.learning_rate=1e-3",
+                                                               "data.num_train_scenes=100"])
+
+Overrides name a field by its dotted path from the `ExperimentConfig` and take a Python-like
+value parsed by the field's type (``1e-3``, ``100``, ``true``, ``none``, ``"(4, 8)"``, a bare
+string); every changed dataclass is rebuilt with `dataclasses.replace`, so its own validation
+runs. `write_config_json` stores the effective config of a run in its work directory.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import hashlib
+import importlib.util
+import json
+import pathlib
+import sys
+import typing
+
+from dogm_jax.data.build import BuildConfig, config_from_json
+from dogm_jax.errors import ConfigError
+from dogm_jax.models import family_of
+
+SCHEDULES = ("constant", "cosine")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and bookkeeping (paper: Adam 2e-4, batch 6, 85 epochs, lambda_b 1, lambda_k 0.005,
+    BCE positive weight 5).
+
+    max_steps / max_seconds: stop (with a checkpoint) after this many steps in total / seconds in
+    this run, whichever comes first; None = no limit.
+    """
+
+    batch_size: int = 6
+    epochs: int = 85
+    learning_rate: float = 2e-4
+    schedule: str = "constant"
+    warmup_steps: int = 0
+    grad_clip: float | None = None
+    weight_decay: float = 0.0
+    pos_weight: float = 5.0
+    lambda_bce: float = 1.0
+    lambda_kl: float = 0.005
+    semantic_source: str = "annotations"
+    target: str = "perceived"
+    seed: int = 0
+    log_every_steps: int = 10
+    checkpoint_every_steps: int = 500
+    keep_checkpoints: int = 3
+    max_steps: int | None = None
+    max_seconds: float | None = None
+
+    def __post_init__(self):
+        for name in ("batch_size", "epochs", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"TrainConfig.{name} must be >= 1")
+        if not self.learning_rate > 0:
+            raise ConfigError("TrainConfig.learning_rate must be > 0")
+        if self.pos_weight <= 0 or self.lambda_bce < 0 or self.lambda_kl < 0:
+            raise ConfigError("TrainConfig.pos_weight must be > 0 and the loss weights >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """A whole experiment: the dataset it builds / reads, the model and its training.
+
+    model: any registered model config (`dogm_jax.models.family_of`).
+    dataset_dir: where the dataset of ``data`` lives (relative paths: to the working directory).
+    """
+
+    data: BuildConfig
+    model: object
+    train: TrainConfig
+    dataset_dir: str
+
+    def __post_init__(self):
+        family_of(self.model)  # a registered model config
+        if self.model.grid_size != self.data.network_size:
+            raise ConfigError(f"ExperimentConfig: model.grid_size {self.model.grid_size} differs from the dataset's "
+                              f"network_size {self.data.network_size}")
+        if self.model.n_future != self.data.num_targets - 1 or self.model.input_frames != self.data.input_frames:
+            raise ConfigError("ExperimentConfig: the model's input_frames / n_future must match the dataset's windows")
+
+    def to_json(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self), sort_keys=True, default=str))
+
+    def resume_key(self) -> dict:
+        """The parts of the config a checkpoint must match to be resumed (see `resume_key`)."""
+        return resume_key(self.to_json())
+
+
+_BOOKKEEPING = ("max_steps", "max_seconds", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints")
+
+
+def resume_key(config_json: dict) -> dict:
+    """An `ExperimentConfig.to_json` without the run budget and bookkeeping (max_steps,
+    max_seconds, logging and checkpoint cadence): what a resumed run must share."""
+    # The data part goes through `config_from_json`, so a checkpoint written before a BuildConfig
+    # field was added still matches (the field takes its default).
+    data = json.loads(config_from_json(config_json["data"]).to_json())
+    return dict(config_json, data=data, train={k: v for k, v in config_json["train"].items() if k not in _BOOKKEEPING})
+
+
+def load_config_file(path):
+    """A config file as a module (it defines ``get_config()``, and optionally ``ogm_model(kind)``).
+
+    The module is registered in `sys.modules` while it runs, so a config written in the project's
+    own style (``from __future__ import annotations`` and dataclasses) works.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} not found (the shipped ones are in experiments/configs/)")
+    name = f"dogm_jax_config_{path.stem}_{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:8]}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except Exception:
+        del sys.modules[name]
+        raise
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"{path} defines no get_config(); it must return a dogm_jax.config.ExperimentConfig")
+    return module
+
+
+def load_experiment(path, overrides=()) -> ExperimentConfig:
+    """``get_config()`` of a config file with the ``--set`` style ``overrides`` applied."""
+    config = load_config_file(path).get_config()
+    if not isinstance(config, ExperimentConfig):
+        raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, expected a dogm_jax.config.ExperimentConfig")
+    return apply_overrides(config, overrides)
+
+
+def apply_overrides(config, overrides):
+    """``config`` with each ``"dotted.path=value"`` of ``overrides`` applied (see the module docstring)."""
+    for override in overrides:
+        path, sep, text = override.partition("=")
+        if not sep or not path.strip():
+            raise ConfigError(f"--set {override!r}: expected FIELD=VALUE, e.g. train.learning_rate=1e-3")
+        try:
+            config = _replace_path(config, path.strip().split("."), text.strip())
+        except ConfigError as error:
+            raise ConfigError(f"--set {override}: {error}") from None
+        except (ValueError, TypeError) as error:  # a dataclass's own validation
+            raise ConfigError(f"--set {override}: {error}") from None
+    return config
+
+
+def _replace_path(node, names: list[str], text: str):
+    if not dataclasses.is_dataclass(node):
+        raise ConfigError(f"{type(node).__name__} has no fields to set")
+    fields = {f.name: f for f in dataclasses.fields(node)}
+    name = names[0]
+    if name not in fields:
+        raise ConfigError(f"{type(node).__name__} has no field {name!r}; it has {', '.join(fields)}")
+    current = getattr(node, name)
+    if len(names) > 1:
+        value = _replace_path(current, names[1:], text)
+    elif dataclasses.is_dataclass(current):
+        sub = ", ".join(f.name for f in dataclasses.fields(current))
+        raise ConfigError(f"{name} is a group of settings ({type(current).__name__}); set one of its fields: {sub}")
+    else:
+        value = parse_value(text, current, _annotation(type(node), name))
+    return dataclasses.replace(node, **{name: value})
+
+
+def _annotation(cls, name: str) -> str:
+    try:
+        hints = typing.get_type_hints(cls)
+        return str(hints.get(name, ""))
+    except Exception:  # annotations that do not resolve: fall back to the text
+        return str(next(f.type for f in dataclasses.fields(cls) if f.name == name))
+
+
+def parse_value(text: str, current, annotation: str = ""):
+    """A ``--set`` value as the type of the field's ``current`` value (or its annotation when the
+    current value is None)."""
+    lowered = text.lower()
+    if lowered in ("none", "null"):
+        if current is None or "None" in annotation:
+            return None
+        raise ConfigError(f"the field does not take None (it holds {current!r})")
+    kind = type(current) if current is not None else None
+    if kind is None:
+        kind = float if "float" in annotation else int if "int" in annotation else str
+    try:
+        if kind is bool:
+            if lowered in ("true", "1", "yes"):
+                return True
+            if lowered in ("false", "0", "no"):
+                return False
+            raise ValueError
+        if kind is int:
+            return int(text)
+        if kind is float:
+            return float(text)
+        if kind is tuple:
+            value = ast.literal_eval(text)
+            return tuple(value) if isinstance(value, (list, tuple)) else (value,)
+        if kind is str:
+            return text
+    except (ValueError, SyntaxError):
+        raise ConfigError(f"{text!r} is not a valid {kind.__name__}") from None
+    raise ConfigError(f"a field of type {kind.__name__} cannot be set from the command line")
+
+
+def write_config_json(config: ExperimentConfig, workdir) -> pathlib.Path:
+    """``workdir/config.json``: the effective config of a run (after overrides)."""
+    path = pathlib.Path(workdir) / "config.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(config.to_json(), indent=1, sort_keys=True) + "\n")
+    return path
