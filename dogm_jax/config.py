@@ -104,11 +104,14 @@ _BOOKKEEPING = ("max_steps", "max_seconds", "log_every_steps", "checkpoint_every
 
 def resume_key(config_json: dict) -> dict:
     """An `ExperimentConfig.to_json` without the run budget and bookkeeping (max_steps,
-    max_seconds, logging and checkpoint cadence): what a resumed run must share."""
+    max_seconds, logging and checkpoint cadence) and without ``dataset_dir`` (where the data
+    lives is not what it is: a shared checkpoint restores on a machine with another path): what a
+    resumed or restored run must share."""
     # The data part goes through `config_from_json`, so a checkpoint written before a BuildConfig
     # field was added still matches (the field takes its default).
     data = json.loads(config_from_json(config_json["data"]).to_json())
-    return dict(config_json, data=data, train={k: v for k, v in config_json["train"].items() if k not in _BOOKKEEPING})
+    train = {k: v for k, v in config_json["train"].items() if k not in _BOOKKEEPING}
+    return {k: v for k, v in dict(config_json, data=data, train=train).items() if k != "dataset_dir"}
 
 
 def load_config_file(path):
@@ -143,27 +146,46 @@ def load_experiment(path, overrides=()) -> ExperimentConfig:
 
 
 def apply_overrides(config, overrides):
-    """``config`` with each ``"dotted.path=value"`` of ``overrides`` applied (see the module docstring)."""
+    """``config`` with each ``"dotted.path=value"`` of ``overrides`` applied (see the module docstring).
+
+    The top-level config is rebuilt once, after every override: its cross-field checks (the
+    model's grid size against the dataset's, say) see all of them together.
+    """
+    changes: dict[str, object] = {}
     for override in overrides:
         path, sep, text = override.partition("=")
         if not sep or not path.strip():
             raise ConfigError(f"--set {override!r}: expected FIELD=VALUE, e.g. train.learning_rate=1e-3")
+        names = path.strip().split(".")
         try:
-            config = _replace_path(config, path.strip().split("."), text.strip())
-        except ConfigError as error:
+            if len(names) == 1:
+                changes[names[0]] = _replace_path(config, names, text.strip(), rebuild=False)
+            else:
+                _field_names(config, names[0])
+                current = changes.get(names[0], getattr(config, names[0]))
+                changes[names[0]] = _replace_path(current, names[1:], text.strip())
+        except (ValueError, TypeError) as error:  # ConfigError, or a dataclass's own validation
             raise ConfigError(f"--set {override}: {error}") from None
-        except (ValueError, TypeError) as error:  # a dataclass's own validation
-            raise ConfigError(f"--set {override}: {error}") from None
-    return config
+    if not changes:
+        return config
+    try:
+        return dataclasses.replace(config, **changes)
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"--set {' '.join(overrides)}: {error}") from None
 
 
-def _replace_path(node, names: list[str], text: str):
+def _field_names(node, name: str):
     if not dataclasses.is_dataclass(node):
         raise ConfigError(f"{type(node).__name__} has no fields to set")
-    fields = {f.name: f for f in dataclasses.fields(node)}
-    name = names[0]
+    fields = [f.name for f in dataclasses.fields(node)]
     if name not in fields:
         raise ConfigError(f"{type(node).__name__} has no field {name!r}; it has {', '.join(fields)}")
+
+
+def _replace_path(node, names: list[str], text: str, rebuild: bool = True):
+    """``node`` with the field at ``names`` set from ``text`` (``rebuild=False``: just the value)."""
+    name = names[0]
+    _field_names(node, name)
     current = getattr(node, name)
     if len(names) > 1:
         value = _replace_path(current, names[1:], text)
@@ -172,7 +194,7 @@ def _replace_path(node, names: list[str], text: str):
         raise ConfigError(f"{name} is a group of settings ({type(current).__name__}); set one of its fields: {sub}")
     else:
         value = parse_value(text, current, _annotation(type(node), name))
-    return dataclasses.replace(node, **{name: value})
+    return dataclasses.replace(node, **{name: value}) if rebuild else value
 
 
 def _annotation(cls, name: str) -> str:

@@ -153,3 +153,19 @@ def test_step_does_not_retrace_across_steps_or_sequences(small_params, simulate_
 def test_invalid_parameters_fail_at_construction_naming_the_parameter(changes, name):
     with pytest.raises(ValueError, match=name):
         FilterParams(**{"grid": GridSpec(-5.0, 5.0, -5.0, 5.0, 0.5), **changes})
+
+
+def test_wrong_input_shapes_fail_at_trace_time_naming_the_argument():
+    from dogm_jax.filter import FilterParams, init, run, step
+    from dogm_jax.grid import GridSpec
+
+    params = FilterParams(grid=GridSpec(-5.0, 5.0, -5.0, 5.0, 0.5), num_particles=2**8, num_birth_particles=2**6)
+    state, pose, key = init(params), jnp.eye(4), jax.random.key(0)
+    nuscenes_points = jnp.zeros((100, 4))  # x, y, z, intensity
+    with pytest.raises(AssertionError, match=r"filter.step: argument 'points' must have shape \(\*, 3\), got \(100, 4\); "
+                                             r"points are \(x, y, z\)"):
+        step(state, nuscenes_points, jnp.ones(100, bool), pose, 0.1, params, key)
+    with pytest.raises(AssertionError, match=r"filter.step: argument 'mask' must have shape \(100,\), got \(99,\)"):
+        step(state, nuscenes_points[:, :3], jnp.ones(99, bool), pose, 0.1, params, key)
+    with pytest.raises(AssertionError, match=r"filter.run: argument 'sensor_poses' must have shape \(3, 4, 4\), got \(4, 4\)"):
+        run(state, jnp.zeros((3, 100, 3)), jnp.ones((3, 100), bool), pose, jnp.full(3, 0.1), params, key)

@@ -19,12 +19,11 @@ from conftest import TINY
 from flax import nnx
 
 from dogm_jax.config import ExperimentConfig, TrainConfig
-from dogm_jax.models import layers
+from dogm_jax.models import layers, losses
 from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
-from dogm_jax.train import losses
 from dogm_jax.train import step as steps
 from dogm_jax.train.checkpoint import Checkpointer
-from dogm_jax.train.loop import NonFiniteLossError, train
+from dogm_jax.train.loop import NonFiniteLossError, restore_trained, train
 from experiments.configs import notebook
 
 TINY_MODEL = notebook.get_config("tiny").model
@@ -247,3 +246,60 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, 
     state, _ = final_params(tmp_path / "run", config)
     assert int(state.step) == 2
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
+
+
+def read_event_scalars(directory) -> dict[str, list[tuple[int, float]]]:
+    """The scalars of TensorBoard event files (TFRecord framing: length, crc, Event proto, crc)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    scalars: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(pathlib.Path(directory).glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        offset = 0
+        while offset < len(data):
+            (length,) = struct.unpack("<Q", data[offset : offset + 8])
+            event = event_pb2.Event.FromString(data[offset + 12 : offset + 12 + length])
+            offset += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return scalars
+
+
+def test_checkpoint_restores_without_its_dataset_and_logs_reach_tensorboard(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    config = experiment(root, max_steps=4)  # 1 step per epoch; the budget stops at step 4 before its validation
+    train(config, tmp_path / "run", log=lambda line: None)
+    stored = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert stored == config.to_json()
+    # Shared without the dataset: another path that holds nothing.
+    elsewhere = dataclasses.replace(config, dataset_dir=str(tmp_path / "not-here"))
+    graphdef, state, record = restore_trained(elsewhere, tmp_path / "run", "best")
+    assert record["steps_per_epoch"] == 1 and 1 <= int(state.step) <= 4
+    best_loss = min(r["val_loss"] for r in map(json.loads, (tmp_path / "run" / "metrics.jsonl").read_text().splitlines())
+                    if "val_loss" in r)
+    assert record["epoch"] == next(r["epoch"] for r in map(json.loads, (tmp_path / "run" / "metrics.jsonl").read_text().splitlines())
+                                   if r.get("val_loss") == best_loss)
+    # One manager: latest N and the best, nothing else.
+    kept = sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit())
+    assert kept == sorted({2, 3, 4} | {int(state.step)})
+    scalars = read_event_scalars(tmp_path / "run" / "tensorboard")
+    assert [step for step, _ in scalars["train/loss"]] == [1, 2, 3, 4]
+    assert [step for step, _ in scalars["val_loss"]] == [1, 2, 3] and "val_iou_mean" in scalars and "val_pr_auc_mean" in scalars
+    logged = logged_losses(tmp_path / "run")
+    assert [round(v, 5) for _, v in scalars["train/loss"]] == [round(logged[s], 5) for s in (1, 2, 3, 4)]
+
+
+def test_models_name_the_argument_with_the_wrong_shape():
+    model = Forecaster(TINY_MODEL, rngs=nnx.Rngs(0))
+    batch = random_batch(np.random.default_rng(0))
+    with pytest.raises(AssertionError, match=r"Forecaster: argument 'x' must have shape \(\*, 10, 32, 32, 4\), got \(2, 10, 32, 32, 3\)"):
+        model(batch["x"][..., :3], batch["map"])
+    with pytest.raises(AssertionError, match=r"argument 'map_image' must have shape \(2, 32, 32, 3\), got \(2, 16, 16, 3\)"):
+        model(batch["x"], batch["map"][:, :16, :16])
+    from dogm_jax.models.ogm import OGMConfig, OGMPredictor
+
+    ogm = OGMPredictor(OGMConfig.quick("predrnn", grid_size=32), rngs=nnx.Rngs(0))
+    with pytest.raises(AssertionError, match=r"OGMPredictor: argument 'frames' must have shape \(\*, 10, 32, 32, 3\), got \(2, 10, 32, 32, 4\)"):
+        ogm(batch["x"])

@@ -28,7 +28,7 @@ class Checkpointer:
         metric = lambda metrics: metrics[best_metric]
         keep = policies.AnyPreservationPolicy([
             policies.LatestN(n=keep_latest),
-            policies.BestN(get_metric_fn=metric, reverse=best_mode == "max", n=1, keep_checkpoints_without_metrics=False),
+            policies.BestN(get_metric_fn=metric, reverse=best_mode == "min", n=1, keep_checkpoints_without_metrics=False),  # keeps the last n of the sorted order
         ])
         options = ocp.CheckpointManagerOptions(create=True, preservation_policy=keep, best_fn=metric, best_mode=best_mode)
         self.manager = ocp.CheckpointManager(self.directory, options=options)

@@ -1,0 +1,119 @@
+"""Config files, ``--set`` overrides, and the scripts as a user meets them: from any folder, with
+one-line errors and plain help text."""
+
+import dataclasses
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from dogm_jax.config import apply_overrides, load_config_file, load_experiment, write_config_json
+from dogm_jax.errors import ConfigError, DogmError
+from experiments import common
+
+QUICK = str(common.DEFAULT_CONFIG)
+
+
+def test_overrides_reach_nested_fields_with_the_fields_types():
+    config = load_experiment(QUICK, ["train.learning_rate=1e-3", "data.num_train_scenes=100", "data.sim.duration_s=10",
+                                     "train.grad_clip=none", "train.max_steps=7", "model.use_map=false",
+                                     "data.other_categories=('pole', 'building')"])
+    assert config.train.learning_rate == 1e-3 and isinstance(config.train.learning_rate, float)
+    assert config.data.num_train_scenes == 100 and isinstance(config.data.num_train_scenes, int)
+    assert config.data.sim.duration_s == 10.0 and config.train.grad_clip is None and config.train.max_steps == 7
+    assert config.model.use_map is False and config.data.other_categories == ("pole", "building")
+    # Fields that must agree change together: the cross-field check runs after all overrides.
+    bigger = load_experiment(QUICK, ["data.network_size=128", "model.grid_size=128"])
+    assert bigger.data.network_grid.rows == bigger.model.grid_size == 128
+    base = load_experiment(QUICK)
+    assert dataclasses.replace(config.train, learning_rate=base.train.learning_rate, grad_clip=base.train.grad_clip,
+                               max_steps=base.train.max_steps) == base.train  # nothing else changed
+
+
+@pytest.mark.parametrize("override, message", [
+    ("train.learning_rat=1e-3", "TrainConfig has no field 'learning_rat'; it has batch_size, epochs, learning_rate"),
+    ("train.batch_size=0", "TrainConfig.batch_size must be >= 1"),  # the dataclass's own validation
+    ("train.batch_size=six", "'six' is not a valid int"),
+    ("data.sim=3", "sim is a group of settings \\(SimConfig\\); set one of its fields"),
+    ("train.learning_rate", "expected FIELD=VALUE"),
+    ("data.network_size=128", "model.grid_size 64 differs from the dataset's network_size 128"),
+    ("train.epochs=none", "does not take None"),
+])
+def test_bad_overrides_name_the_field_and_the_problem(override, message):
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(load_experiment(QUICK), [override])
+
+
+def test_a_config_file_in_the_projects_own_style_loads(tmp_path):
+    # `from __future__ import annotations` + a dataclass: crashed when the module was not in sys.modules.
+    path = tmp_path / "mine.py"
+    path.write_text(f'''from __future__ import annotations
+
+import dataclasses
+
+from dogm_jax.config import load_experiment
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    scenes: int = 5
+
+
+def get_config():
+    return load_experiment({QUICK!r}, [f"data.num_train_scenes={{Sizes().scenes}}"])
+''')
+    assert load_experiment(path).data.num_train_scenes == 5
+    assert hasattr(load_config_file(QUICK), "ogm_model")
+    with pytest.raises(ConfigError, match="not found"):
+        load_experiment(tmp_path / "missing.py")
+    (tmp_path / "empty.py").write_text("x = 1\n")
+    with pytest.raises(ConfigError, match="defines no get_config"):
+        load_experiment(tmp_path / "empty.py")
+
+
+def test_effective_config_is_written_and_reads_back(tmp_path):
+    config = load_experiment(QUICK, ["train.learning_rate=3e-4"])
+    stored = json.loads(write_config_json(config, tmp_path).read_text())
+    assert stored == config.to_json() and stored["train"]["learning_rate"] == 3e-4
+
+
+def run_script(module, *args, cwd):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, cwd=cwd, env=env,
+                          timeout=300)
+
+
+def test_scripts_run_from_any_folder_with_plain_help_and_one_line_errors(tmp_path):
+    # Outside the repository: `experiments` is installed with the package.
+    help_text = run_script("experiments.train", "--help", cwd=tmp_path)
+    assert help_text.returncode == 0, help_text.stderr
+    assert help_text.stdout.startswith("usage: python -m experiments.train") and "``" not in help_text.stdout
+    assert "--set FIELD=VALUE" in help_text.stdout and "--out OUT" in help_text.stdout
+    for module in ("experiments.demo", "experiments.make_dataset", "experiments.compare_ogm", "experiments.ablation",
+                   "experiments.figures"):
+        out = run_script(module, "--help", cwd=tmp_path)
+        assert out.returncode == 0 and f"usage: python -m {module}" in out.stdout and "--config" in out.stdout, module
+
+    missing = run_script("experiments.make_dataset", "--config", "nope.py", cwd=tmp_path)
+    assert missing.returncode == 2 and missing.stderr.strip().count("\n") == 0, missing.stderr
+    assert missing.stderr.startswith("error: config file nope.py not found")
+    bad = run_script("experiments.train", "--set", "train.batch_size=0", cwd=tmp_path)
+    assert bad.returncode == 2 and bad.stderr.strip() == "error: --set train.batch_size=0: TrainConfig.batch_size must be >= 1"
+
+
+def test_dataset_and_nuscenes_errors_are_project_errors(tmp_path):
+    from dogm_jax.data.loader import DatasetError, SequenceDataset
+    from dogm_jax.data.nuscenes import NuScenesError, NuScenesSource
+
+    with pytest.raises(DatasetError) as error:
+        SequenceDataset(tmp_path, "train")
+    assert isinstance(error.value, DogmError)
+    with pytest.raises(NuScenesError, match="NUSCENES_DATAROOT") as error:
+        NuScenesSource(str(tmp_path / "no-such-folder"), "v1.0-mini", "all")
+    assert isinstance(error.value, DogmError)
+    out = run_script("experiments.make_dataset", "--config", str(pathlib.Path(common.DEFAULT_CONFIG).parent / "nuscenes.py"),
+                     "--set", f"data.nuscenes.dataroot={tmp_path / 'none'}", cwd=tmp_path)
+    assert out.returncode == 2 and out.stderr.startswith("error: ") and "NUSCENES_DATAROOT" in out.stderr, out.stderr
