@@ -25,7 +25,9 @@ import pathlib
 import sys
 import typing
 
+from dogm_jax.checks import Rule, check_fields, instance_of, integer, number, one_of, optional, text
 from dogm_jax.data.build import BuildConfig, config_from_json
+from dogm_jax.data.schema import SEMANTIC_SOURCES, TARGETS
 from dogm_jax.errors import ConfigError
 from dogm_jax.models import family_of
 
@@ -61,13 +63,14 @@ class TrainConfig:
     max_seconds: float | None = None
 
     def __post_init__(self):
-        for name in ("batch_size", "epochs", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"TrainConfig.{name} must be >= 1")
-        if not self.learning_rate > 0:
-            raise ConfigError("TrainConfig.learning_rate must be > 0")
-        if self.pos_weight <= 0 or self.lambda_bce < 0 or self.lambda_kl < 0:
-            raise ConfigError("TrainConfig.pos_weight must be > 0 and the loss weights >= 0")
+        positive = number(0, lo_open=True)
+        check_fields(self, {
+            "batch_size": integer(1), "epochs": integer(1), "learning_rate": positive, "schedule": one_of(*SCHEDULES),
+            "warmup_steps": integer(0), "grad_clip": optional(positive), "weight_decay": number(0), "pos_weight": positive,
+            "lambda_bce": number(0), "lambda_kl": number(0), "semantic_source": one_of(*SEMANTIC_SOURCES),
+            "target": one_of(*TARGETS), "seed": integer(0), "log_every_steps": integer(1),
+            "checkpoint_every_steps": integer(1), "keep_checkpoints": integer(1), "max_steps": optional(integer(1)),
+            "max_seconds": optional(positive)})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +87,8 @@ class ExperimentConfig:
     dataset_dir: str
 
     def __post_init__(self):
-        family_of(self.model)  # a registered model config
+        check_fields(self, {"data": instance_of(BuildConfig), "model": Rule("a registered model config", _registered, "not-a-model"),
+                            "train": instance_of(TrainConfig), "dataset_dir": text(nonempty=True)})
         if self.model.grid_size != self.data.network_size:
             raise ConfigError(f"ExperimentConfig: model.grid_size {self.model.grid_size} differs from the dataset's "
                               f"network_size {self.data.network_size}")
@@ -97,6 +101,14 @@ class ExperimentConfig:
     def resume_key(self) -> dict:
         """The parts of the config a checkpoint must match to be resumed (see `resume_key`)."""
         return resume_key(self.to_json())
+
+
+def _registered(model) -> bool:
+    try:
+        family_of(model)
+    except TypeError:
+        return False
+    return True
 
 
 _BOOKKEEPING = ("max_steps", "max_seconds", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints")

@@ -18,10 +18,12 @@ Cells are flattened row-major: ``flat = row * W + col``.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax.numpy as jnp
 import numpy as np
+
+from dogm_jax.checks import check_fields, number
+from dogm_jax.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,19 +45,17 @@ class GridSpec:
     resolution_m: float = 0.1
 
     def __post_init__(self):
+        extent = number()
+        check_fields(self, {"x_min_m": extent, "x_max_m": extent, "y_min_m": extent, "y_max_m": extent,
+                            "resolution_m": number(0, lo_open=True)})
         for name in ("x_min_m", "x_max_m", "y_min_m", "y_max_m", "resolution_m"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"GridSpec.{name} must be a finite number, got {value!r}")
-            object.__setattr__(self, name, float(value))
-        if self.resolution_m <= 0:
-            raise ValueError(f"GridSpec.resolution_m must be > 0, got {self.resolution_m}")
+            object.__setattr__(self, name, float(getattr(self, name)))
         for lo, hi in (("x_min_m", "x_max_m"), ("y_min_m", "y_max_m")):
             if getattr(self, hi) <= getattr(self, lo):
-                raise ValueError(f"GridSpec.{hi} must be greater than GridSpec.{lo}")
+                raise ConfigError(f"GridSpec.{hi} must be greater than GridSpec.{lo}")
             cells = (getattr(self, hi) - getattr(self, lo)) / self.resolution_m
             if abs(cells - round(cells)) > 1e-6:
-                raise ValueError(
+                raise ConfigError(
                     f"GridSpec extent {lo}..{hi} ({getattr(self, hi) - getattr(self, lo)} m) is not a "
                     f"whole number of cells of {self.resolution_m} m; adjust the extent or the resolution"
                 )

@@ -35,6 +35,8 @@ def summary_lines(manifest: dict, root: pathlib.Path, seconds: float) -> list[st
 def main(argv=None):
     parser = common.parser("experiments.make_dataset", __doc__)
     parser.add_argument("--out", help="dataset folder (default: the config's dataset_dir)")
+    parser.add_argument("--force", action="store_true",
+                        help="rebuild shards (and the manifest) that another config made, instead of refusing")
     args = parser.parse_args(argv)
     experiment = load_experiment(args.config, args.overrides)
     config = experiment.data
@@ -51,7 +53,7 @@ def main(argv=None):
         bar = "#" * (20 * len(done) // max(total_shards, 1))
         print(f"[{bar:<20}] {len(done)}/{total_shards} {elapsed:6.0f} s  {line}", flush=True)
 
-    manifest = build_dataset(config, root, progress=progress)
+    manifest = build_dataset(config, root, progress=progress, force=args.force)
     print("\n".join(summary_lines(manifest, root, time.perf_counter() - start)))
 
 

@@ -35,7 +35,7 @@ def test_overrides_reach_nested_fields_with_the_fields_types():
 
 @pytest.mark.parametrize("override, message", [
     ("train.learning_rat=1e-3", "TrainConfig has no field 'learning_rat'; it has batch_size, epochs, learning_rate"),
-    ("train.batch_size=0", "TrainConfig.batch_size must be >= 1"),  # the dataclass's own validation
+    ("train.batch_size=0", "TrainConfig.batch_size must be an integer >= 1, got 0"),  # the dataclass's own validation
     ("train.batch_size=six", "'six' is not a valid int"),
     ("data.sim=3", "sim is a group of settings \\(SimConfig\\); set one of its fields"),
     ("train.learning_rate", "expected FIELD=VALUE"),
@@ -101,7 +101,7 @@ def test_scripts_run_from_any_folder_with_plain_help_and_one_line_errors(tmp_pat
     assert missing.returncode == 2 and missing.stderr.strip().count("\n") == 0, missing.stderr
     assert missing.stderr.startswith("error: config file nope.py not found")
     bad = run_script("experiments.train", "--set", "train.batch_size=0", cwd=tmp_path)
-    assert bad.returncode == 2 and bad.stderr.strip() == "error: --set train.batch_size=0: TrainConfig.batch_size must be >= 1"
+    assert bad.returncode == 2 and bad.stderr.strip() == "error: --set train.batch_size=0: TrainConfig.batch_size must be an integer >= 1, got 0"
 
 
 def test_dataset_and_nuscenes_errors_are_project_errors(tmp_path):

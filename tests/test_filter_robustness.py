@@ -162,10 +162,31 @@ def test_wrong_input_shapes_fail_at_trace_time_naming_the_argument():
     params = FilterParams(grid=GridSpec(-5.0, 5.0, -5.0, 5.0, 0.5), num_particles=2**8, num_birth_particles=2**6)
     state, pose, key = init(params), jnp.eye(4), jax.random.key(0)
     nuscenes_points = jnp.zeros((100, 4))  # x, y, z, intensity
-    with pytest.raises(AssertionError, match=r"filter.step: argument 'points' must have shape \(\*, 3\), got \(100, 4\); "
+    with pytest.raises(ValueError, match=r"filter.step: argument 'points' must have shape \(\*, 3\), got \(100, 4\); "
                                              r"points are \(x, y, z\)"):
         step(state, nuscenes_points, jnp.ones(100, bool), pose, 0.1, params, key)
-    with pytest.raises(AssertionError, match=r"filter.step: argument 'mask' must have shape \(100,\), got \(99,\)"):
+    with pytest.raises(ValueError, match=r"filter.step: argument 'mask' must have shape \(100,\), got \(99,\)"):
         step(state, nuscenes_points[:, :3], jnp.ones(99, bool), pose, 0.1, params, key)
-    with pytest.raises(AssertionError, match=r"filter.run: argument 'sensor_poses' must have shape \(3, 4, 4\), got \(4, 4\)"):
+    with pytest.raises(ValueError, match=r"filter.run: argument 'sensor_poses' must have shape \(3, 4, 4\), got \(4, 4\)"):
         run(state, jnp.zeros((3, 100, 3)), jnp.ones((3, 100), bool), pose, jnp.full(3, 0.1), params, key)
+
+
+def test_masks_must_be_bool_per_point_and_poses_rigid():
+    from dogm_jax.filter import FilterParams, init, step
+    from dogm_jax.grid import GridSpec
+
+    params = FilterParams(grid=GridSpec(-5.0, 5.0, -5.0, 5.0, 0.5), num_particles=2**8, num_birth_particles=2**6)
+    state, key = init(params), jax.random.key(0)
+    points = jnp.tile(jnp.array([[3.0, 0.5, 1.0]]), (50, 1))
+    with pytest.raises(ValueError, match="argument 'mask' must be a bool array .* got int32"):
+        step(state, points, jnp.full(50, 2, jnp.int32), jnp.eye(4), 0.1, params, key)  # used to drop every point
+    with pytest.raises(ValueError, match=r"argument 'mask' must have shape \(50,\), got \(1,\)"):
+        step(state, points, jnp.ones(1, bool), jnp.eye(4), 0.1, params, key)  # used to be broadcast
+    _, good = step(state, points, jnp.ones(50, bool), jnp.eye(4), 0.1, params, key)
+    assert int(good.sensor.pose_invalid) == 0 and int(good.sensor.points_used) == 50
+    for name, pose in (("scaled by 0.5", jnp.eye(4).at[:3, :3].multiply(0.5)),
+                       ("mirrored", jnp.diag(jnp.array([1.0, -1.0, 1.0, 1.0]))),
+                       ("sheared", jnp.eye(4).at[0, 1].set(0.3)),
+                       ("projective last row", jnp.eye(4).at[3, 0].set(0.1))):
+        _, diag = step(state, points, jnp.ones(50, bool), pose, 0.1, params, key)
+        assert int(diag.sensor.pose_invalid) == 1 and int(diag.sensor.points_used) == 0, name

@@ -184,14 +184,46 @@ def test_clear_errors_for_missing_pieces(tiny_nuscenes, tmp_path):
         nuscenes.NuScenesSource(broken, VERSION, cache_dir=tmp_path / "c3").load_scene("scene-0061")
 
 
-def test_the_index_is_cached(tiny_nuscenes, tmp_path, monkeypatch):
+def test_the_index_is_cached_as_data_keyed_by_the_tables_contents(tiny_nuscenes, tmp_path, monkeypatch):
+    import os
+    import pickle
+    import shutil
+
     root, _ = tiny_nuscenes
     first = nuscenes.NuScenesSource(root, VERSION, cache_dir=tmp_path)
-    assert len(list(tmp_path.glob(f"{VERSION}-*.pkl"))) == 1
-    monkeypatch.setattr(nuscenes, "build_index", lambda tables: pytest.fail("the cache was not used"))
-    second = nuscenes.NuScenesSource(root, VERSION, cache_dir=tmp_path)
-    assert second.scene_names() == first.scene_names()
-    assert second.index["scene-0061"].keyframe_us == first.index["scene-0061"].keyframe_us
+    caches = list(tmp_path.glob(f"{VERSION}-*.json"))
+    assert len(caches) == 1 and not list(tmp_path.glob("*.pkl"))
+    built = nuscenes._index_to_json(first.index)
+    with monkeypatch.context() as m:
+        m.setattr(nuscenes, "build_index", lambda tables: pytest.fail("the cache was not used"))
+        second = nuscenes.NuScenesSource(root, VERSION, cache_dir=tmp_path)
+    assert nuscenes._index_to_json(second.index) == built  # the JSON round trip is exact
+
+    # A crafted cache file never runs code: a pickle payload in the cache file's place is not
+    # unpickled; the index is rebuilt (and the payload's marker never appears).
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    caches[0].write_bytes(pickle.dumps(Payload()))
+    third = nuscenes.NuScenesSource(root, VERSION, cache_dir=tmp_path)
+    assert not marker.exists() and third.scene_names() == first.scene_names()
+    assert nuscenes._index_to_json(third.index) == built
+
+    # A table changed with the same size and modification time is a new key, not a stale index.
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    table = copy / VERSION / "scene.json"
+    stat = table.stat()
+    text = table.read_text()
+    changed = text.replace("scene-0061", "scene-0062", 1)
+    assert len(changed) == len(text)
+    table.write_text(changed)
+    os.utime(table, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert nuscenes._cache_key(copy, VERSION) != nuscenes._cache_key(root, VERSION)
+    assert "scene-0062" in nuscenes.NuScenesSource(copy, VERSION, cache_dir=tmp_path).scene_names()
 
 
 def test_a_dataset_builds_from_nuscenes_through_make_dataset(tiny_nuscenes, tmp_path):
@@ -257,3 +289,38 @@ def test_matches_nuscenes_devkit_when_importable(tiny_nuscenes, source):
         via_devkit = Quaternion(ego["rotation"]).rotate(Quaternion(calibration["rotation"]).rotate(point)
                                                         + calibration["translation"]) + ego["translation"]
         np.testing.assert_allclose(sweep.sensor_pose[:3, :3] @ point + sweep.sensor_pose[:3, 3], via_devkit, atol=1e-9)
+
+
+def test_damaged_tables_and_lidar_files_are_named(tiny_nuscenes, tmp_path):
+    import shutil
+
+    root, _ = tiny_nuscenes
+    # A dangling token: an annotation whose instance is not in instance.json.
+    dangling = tmp_path / "dangling"
+    shutil.copytree(root, dangling)
+    annotations = json.loads((dangling / VERSION / "sample_annotation.json").read_text())
+    annotations[0]["instance_token"] = "nope"
+    (dangling / VERSION / "sample_annotation.json").write_text(json.dumps(annotations))
+    with pytest.raises(nuscenes.NuScenesError, match="instance.json has no record with token 'nope'"):
+        nuscenes.NuScenesSource(dangling, VERSION, cache_dir=tmp_path / "c1")
+    # A zero quaternion in an ego pose.
+    zero = tmp_path / "zero"
+    shutil.copytree(root, zero)
+    poses = json.loads((zero / VERSION / "ego_pose.json").read_text())
+    poses[0]["rotation"] = [0.0, 0.0, 0.0, 0.0]
+    (zero / VERSION / "ego_pose.json").write_text(json.dumps(poses))
+    with pytest.raises(nuscenes.NuScenesError, match=r"ego_pose .*rotation \[0.0, 0.0, 0.0, 0.0\] is not a quaternion"):
+        nuscenes.NuScenesSource(zero, VERSION, cache_dir=tmp_path / "c2")
+    # A .pcd.bin 2 bytes too long (trailing bytes used to be dropped) and an empty one.
+    source = nuscenes.NuScenesSource(root, VERSION, cache_dir=tmp_path / "c3")
+    name = source.index["scene-0061"].sweeps[0].filename
+    data = (root / name).read_bytes()
+    damaged = tmp_path / "lidar"
+    (damaged / name).parent.mkdir(parents=True)
+    (damaged / name).write_bytes(data + b"\0\0")
+    with pytest.raises(nuscenes.NuScenesError, match=f"has {len(data) + 2} bytes: a .pcd.bin holds 5 float32"):
+        nuscenes.read_points(damaged, name)
+    (damaged / name).write_bytes(b"")
+    with pytest.raises(nuscenes.NuScenesError, match="has 0 bytes"):
+        nuscenes.read_points(damaged, name)
+    assert nuscenes.read_points(root, name).shape == (len(data) // 20, 3)

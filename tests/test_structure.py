@@ -24,8 +24,8 @@ PACKAGE = pathlib.Path(dogm_jax.__file__).parent
 
 # Layer of each top-level part of dogm_jax (see ARCHITECTURE.md): a part may import parts of
 # its own layer or below.
-LAYERS = {"grid": 0, "checks": 0, "errors": 0, "geometry": 1, "scene": 1, "filter": 2, "sim": 3, "data": 4,
-          "eval": 5, "viz": 5, "models": 6, "config": 7, "train": 8}
+LAYERS = {"errors": 0, "checks": 1, "grid": 2, "geometry": 3, "scene": 3, "filter": 4, "sim": 5, "data": 6,
+          "eval": 7, "viz": 7, "models": 8, "config": 9, "train": 10}
 
 
 def part_of(module: str) -> str:

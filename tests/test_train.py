@@ -294,12 +294,74 @@ def test_checkpoint_restores_without_its_dataset_and_logs_reach_tensorboard(tiny
 def test_models_name_the_argument_with_the_wrong_shape():
     model = Forecaster(TINY_MODEL, rngs=nnx.Rngs(0))
     batch = random_batch(np.random.default_rng(0))
-    with pytest.raises(AssertionError, match=r"Forecaster: argument 'x' must have shape \(\*, 10, 32, 32, 4\), got \(2, 10, 32, 32, 3\)"):
+    with pytest.raises(ValueError, match=r"Forecaster: argument 'x' must have shape \(\*, 10, 32, 32, 4\), got \(2, 10, 32, 32, 3\)"):
         model(batch["x"][..., :3], batch["map"])
-    with pytest.raises(AssertionError, match=r"argument 'map_image' must have shape \(2, 32, 32, 3\), got \(2, 16, 16, 3\)"):
+    with pytest.raises(ValueError, match=r"argument 'map_image' must have shape \(2, 32, 32, 3\), got \(2, 16, 16, 3\)"):
         model(batch["x"], batch["map"][:, :16, :16])
     from dogm_jax.models.ogm import OGMConfig, OGMPredictor
 
     ogm = OGMPredictor(OGMConfig.quick("predrnn", grid_size=32), rngs=nnx.Rngs(0))
-    with pytest.raises(AssertionError, match=r"OGMPredictor: argument 'frames' must have shape \(\*, 10, 32, 32, 3\), got \(2, 10, 32, 32, 4\)"):
+    with pytest.raises(ValueError, match=r"OGMPredictor: argument 'frames' must have shape \(\*, 10, 32, 32, 3\), got \(2, 10, 32, 32, 4\)"):
         ogm(batch["x"])
+
+
+def damage_flip(path: pathlib.Path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def largest_file(step_dir: pathlib.Path) -> pathlib.Path:
+    return max((p for p in step_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+@pytest.mark.parametrize("damage", ["flipped byte", "truncated", "metadata deleted"])
+def test_a_damaged_latest_checkpoint_is_reported_and_the_newest_valid_one_used(tiny_dataset, tmp_path, damage):
+    root, _ = tiny_dataset
+    config = experiment(root, max_steps=4)
+    run = tmp_path / "run"
+    train(config, run, log=lambda line: None)
+    step_dir = run / "checkpoints" / "4"
+    if damage == "flipped byte":
+        damage_flip(largest_file(step_dir))
+    elif damage == "truncated":
+        path = largest_file(step_dir)
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    else:
+        for path in step_dir.rglob("*METADATA*"):
+            path.unlink()
+    lines = []
+    checkpointer = Checkpointer(run, log=lines.append)
+    _, state = steps.create_state(config.model, optax.adam(1.0), 0)
+    try:
+        restored, record = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state))
+    finally:
+        checkpointer.close()
+    assert int(restored.step) == 3 and len(lines) == 1
+    assert lines[0].startswith(f"checkpoint step 4 in {run / 'checkpoints'} is damaged: ") and "restored step 3 instead" in lines[0]
+    # Training resumes from step 3 (the damaged step 4 is redone) and ends where a straight run ends.
+    log = []
+    train(experiment(root, max_steps=6), run, log=log.append)
+    assert any("restored step 3 instead" in line for line in log) and any("resumed from step 3" in line for line in log)
+    straight = tmp_path / "straight"
+    train(experiment(root, max_steps=6), straight, log=lambda line: None)
+    a, _ = final_params(run, config)
+    b, _ = final_params(straight, config)
+    assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    steps_logged = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()
+                    if "loss" in json.loads(line)]
+    assert steps_logged == sorted(set(steps_logged)) == [1, 2, 3, 4, 5, 6]  # no step twice after the resume
+
+
+def test_no_valid_checkpoint_is_a_clear_error(tiny_dataset, tmp_path):
+    from dogm_jax.train.checkpoint import CheckpointError
+
+    root, _ = tiny_dataset
+    config = experiment(root, max_steps=2)
+    train(config, tmp_path / "run", log=lambda line: None)
+    for step_dir in (tmp_path / "run" / "checkpoints").iterdir():
+        if step_dir.name.isdigit():
+            damage_flip(largest_file(step_dir))
+    with pytest.raises(CheckpointError, match=r"no valid checkpoint to restore \(latest\): step 2 .* damaged: .*; step 1 .*"
+                                              r"damaged: .*Delete .* to start over"):
+        train(experiment(root, max_steps=4), tmp_path / "run", log=lambda line: None)

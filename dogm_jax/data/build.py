@@ -36,6 +36,7 @@ build, with the same bytes as an uninterrupted one. ``manifest.json`` is written
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import os
 import pathlib
@@ -47,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dogm_jax import geometry
+from dogm_jax.checks import check_fields, instance_of, integer, number, one_of, subset_of, text
 from dogm_jax.data import raster, semantics
 from dogm_jax.data.frames import (
     boxes_to_frame,
@@ -55,8 +57,9 @@ from dogm_jax.data.frames import (
     world_to_frame,
 )
 from dogm_jax.data.nuscenes import NuScenesConfig, NuScenesSource, split_scene_names
-from dogm_jax.data.schema import FIELDS, SCHEMA_VERSION, file_sha256
+from dogm_jax.data.schema import FIELDS, SCHEMA_VERSION, DatasetError, config_differences, config_sha256, field_shapes, file_sha256
 from dogm_jax.data.semantics import DetectorConfig
+from dogm_jax.errors import ConfigError
 from dogm_jax.filter import FilterParams, FilterState, init, run
 from dogm_jax.grid import GridSpec
 from dogm_jax.scene import OBJECT_CLASSES, Scene, SceneSource
@@ -111,30 +114,21 @@ class BuildConfig:
     filter_batch: int = 0
 
     def __post_init__(self):
-        if self.source not in SOURCES:
-            raise ValueError(f"BuildConfig.source must be one of {SOURCES}, got {self.source!r}")
+        check_fields(self, {
+            "name": text(nonempty=True), "source": one_of(*SOURCES), "sim": instance_of(SimConfig),
+            "nuscenes": instance_of(NuScenesConfig), "num_train_scenes": integer(0), "num_val_scenes": integer(0),
+            "seed": integer(0), "filter": instance_of(FilterParams), "warmup_frames": integer(0), "input_frames": integer(1),
+            "target_step_frames": integer(1), "num_targets": integer(2), "window_stride_frames": integer(1),
+            "network_size": integer(1), "semantic_rule": one_of(*semantics.SEMANTIC_RULES),
+            "occupied_threshold": number(0, 1, lo_open=True, hi_open=True), "detector": instance_of(DetectorConfig),
+            "other_categories": subset_of(OBJECT_CLASSES, nonempty=False), "max_vehicles": integer(1),
+            "scenes_per_shard": integer(1), "filter_batch": integer(0)})
         if self.source == "nuscenes" and not self.nuscenes.dataroot:
-            raise ValueError("BuildConfig.source is 'nuscenes' but nuscenes.dataroot is empty: set it to the folder "
+            raise ConfigError("BuildConfig.source is 'nuscenes' but nuscenes.dataroot is empty: set it to the folder "
                              "that holds v1.0-*/, samples/, sweeps/ and maps/")
-        for name in ("num_train_scenes", "num_val_scenes", "warmup_frames"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"BuildConfig.{name} must be >= 0")
-        for name in ("input_frames", "target_step_frames", "num_targets", "window_stride_frames",
-                     "network_size", "max_vehicles", "scenes_per_shard"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"BuildConfig.{name} must be >= 1")
-        if self.filter_batch < 0:
-            raise ValueError("BuildConfig.filter_batch must be >= 0 (0 = automatic)")
-        if self.semantic_rule not in semantics.SEMANTIC_RULES:
-            raise ValueError(f"BuildConfig.semantic_rule must be one of {semantics.SEMANTIC_RULES}")
-        if not 0.0 < self.occupied_threshold < 1.0:
-            raise ValueError("BuildConfig.occupied_threshold must be in (0, 1)")
-        unknown = set(self.other_categories) - set(OBJECT_CLASSES)
-        if unknown:
-            raise ValueError(f"BuildConfig.other_categories has unknown classes {sorted(unknown)}; use {OBJECT_CLASSES}")
         self.network_grid  # validates the network size against the grid
         if self.source == "sim" and self.window_frames > self.sim.num_frames:
-            raise ValueError(f"BuildConfig: a window needs {self.window_frames} frames but sim scenes have "
+            raise ConfigError(f"BuildConfig: a window needs {self.window_frames} frames but sim scenes have "
                              f"{self.sim.num_frames}; lengthen sim.duration_s")
 
     @property
@@ -150,7 +144,7 @@ class BuildConfig:
         try:
             return GridSpec(g.x_min_m, g.x_max_m, g.y_min_m, g.y_max_m, resolution)
         except ValueError as error:
-            raise ValueError(f"BuildConfig.network_size {self.network_size} does not divide the grid's "
+            raise ConfigError(f"BuildConfig.network_size {self.network_size} does not divide the grid's "
                              f"lateral extent into whole cells ({error}); pick another size") from None
 
     def to_json(self) -> str:
@@ -440,60 +434,141 @@ def _shard_complete(path: pathlib.Path) -> dict | None:
     """The shard's meta if it is complete (meta present, every file there with its size), else None."""
     try:
         meta = json.loads((path / "meta.json").read_text())
-    except (OSError, ValueError):
+        files = meta["files"]
+    except (OSError, ValueError, KeyError, TypeError):
         return None
-    for name, info in meta["files"].items():
+    for name, info in files.items():
         file = path / name
         if not file.is_file() or file.stat().st_size != info["bytes"]:
             return None
     return meta
 
 
-def write_shard(directory: pathlib.Path, samples: list[dict], meta: dict) -> dict:
-    """Write a shard atomically (temporary folder, then rename). Returns its meta with checksums."""
+def write_shard(directory: pathlib.Path, samples: list[dict], meta: dict, shapes: dict[str, tuple] | None = None) -> dict:
+    """Write a shard atomically (temporary folder, then rename). Returns its meta with checksums.
+
+    shapes: the per-sequence shape of each field (`schema.field_shapes`), checked before writing.
+    A failed write (a full disk, say) removes the temporary folder and names the file.
+    """
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = directory.parent / f".tmp-{directory.name}-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
-    tmp.mkdir()
     files = {}
-    for field, (dtype, _) in FIELDS.items():
-        array = np.stack([s[field] for s in samples]).astype(dtype)
-        np.save(tmp / f"{field}.npy", array)
-        files[f"{field}.npy"] = {"sha256": file_sha256(tmp / f"{field}.npy"), "bytes": (tmp / f"{field}.npy").stat().st_size,
-                                 "shape": list(array.shape)}
-    meta = {**meta, "files": files}
-    (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+    path = tmp
+    try:
+        tmp.mkdir()
+        for field, (dtype, _) in FIELDS.items():
+            array = np.stack([s[field] for s in samples]).astype(dtype)
+            if shapes is not None and array.shape[1:] != shapes[field]:
+                raise ValueError(f"field {field} has shape {array.shape[1:]} per sequence, the schema says {shapes[field]}")
+            path = tmp / f"{field}.npy"
+            np.save(path, array)
+            files[f"{field}.npy"] = {"sha256": file_sha256(path), "bytes": path.stat().st_size, "shape": list(array.shape)}
+        meta = {**meta, "files": files}
+        path = tmp / "meta.json"
+        path.write_text(json.dumps(meta, indent=1, sort_keys=True))
+    except OSError as error:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DatasetError(f"writing {path} failed ({error.strerror or error}); nothing of shard {directory} was kept: "
+                           "free some space and rerun (complete shards are kept)") from None
     if directory.exists():  # an incomplete shard from a killed build
         shutil.rmtree(directory)
     os.replace(tmp, directory)
     return meta
 
 
+class _BuildLock:
+    """An exclusive lock on a dataset folder while it is built (released when the process ends, also when killed)."""
+
+    def __init__(self, root: pathlib.Path):
+        self.path = root / ".build.lock"
+
+    def __enter__(self):
+        self._file = open(self.path, "a+")
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._file.seek(0)
+            holder = self._file.read().strip() or "unknown"
+            self._file.close()
+            raise DatasetError(f"{self.path.parent} is being built by another process (PID {holder}, lock {self.path}); "
+                               "wait for it to finish or build into another folder") from None
+        self._file.seek(0)
+        self._file.truncate()
+        self._file.write(f"{os.getpid()}\n")
+        self._file.flush()
+        return self
+
+    def __exit__(self, *exc):
+        fcntl.flock(self._file, fcntl.LOCK_UN)
+        self._file.close()
+
+
+def _write_json_atomically(path: pathlib.Path, data: dict):
+    tmp = path.parent / f".tmp-{path.stem}-{os.getpid()}.json"
+    try:
+        tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise DatasetError(f"writing {path} failed ({error.strerror or error}); free some space and rerun "
+                           "(complete shards are kept)") from None
+    os.replace(tmp, path)
+
+
+def _mismatch(what: str, recorded: dict | None, config_json: dict) -> str:
+    if not recorded:
+        return f"{what} records no config (built by an older dogm_jax)"
+    changes = config_differences(recorded, config_json)
+    return f"{what} was built with another config ({'; '.join(changes[:6])}{' ...' if len(changes) > 6 else ''})"
+
+
 def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = print,
-                  max_new_shards: int | None = None) -> dict | None:
+                  max_new_shards: int | None = None, force: bool = False) -> dict | None:
     """Build (or resume building) the dataset of ``config`` under ``root``.
+
+    Resuming reuses complete shards only if they record this config (its digest); a folder that
+    holds shards or a manifest of another config is refused, naming what differs, unless
+    ``force`` (those are then rebuilt). One build at a time holds the folder's lock.
 
     Args:
       progress: called with one line per finished shard.
       max_new_shards: stop after writing this many new shards (without a manifest): a build can
         be done in parts; rerunning continues it.
+      force: rebuild shards (and the manifest) of another config instead of refusing.
     Returns:
       The manifest (also written to ``root/manifest.json``), or None if stopped early.
     """
     root = pathlib.Path(root)
     root.mkdir(parents=True, exist_ok=True)
+    with _BuildLock(root):
+        return _build_locked(config, root, progress, max_new_shards, force)
+
+
+def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_shards, force) -> dict | None:
+    config_json = json.loads(config.to_json())
+    digest = config_sha256(config_json)
+    refuse = lambda reason: DatasetError(f"{reason}; build into a new folder, or pass --force (force=True) to rebuild "
+                                         f"what differs in {root}")
     manifest_path = root / "manifest.json"
     if manifest_path.exists():
-        existing = json.loads(manifest_path.read_text())
-        if config_from_json(existing.get("config", {})) != config:  # (fields added since take their defaults)
-            raise ValueError(f"{root} holds a dataset built with another config; use a new folder or delete {root}")
-    for stale in root.glob("*/.tmp-*"):  # half-written shards of a killed build
-        shutil.rmtree(stale)
+        try:
+            existing = json.loads(manifest_path.read_text())
+            same = config_from_json(existing["config"]) == config  # (fields added since take their defaults)
+        except (ValueError, KeyError, TypeError):
+            existing, same = {}, False
+        if not same:
+            if not force:
+                raise refuse(_mismatch(f"{root}", existing.get("config") if isinstance(existing, dict) else None, config_json))
+            manifest_path.unlink()
+    for stale in [*root.glob("*/.tmp-*"), *root.glob(".tmp-*")]:  # half-written shards / manifests of a killed build
+        shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
     source = make_source(config)
     splits = split_scenes(config, source)
+    shapes = field_shapes(config.network_grid.rows, config.network_grid.cols, config.input_frames, config.num_targets,
+                          config.max_vehicles)
     written = 0
-    manifest = {"schema_version": SCHEMA_VERSION, "config": json.loads(config.to_json()),
+    manifest = {"schema_version": SCHEMA_VERSION, "config": config_json,
                 "fields": {k: {"dtype": d, "encoding": e} for k, (d, e) in FIELDS.items()},
                 "network_grid": dataclasses.asdict(config.network_grid), "splits": {}}
     all_names = list(source.scene_names())
@@ -503,6 +578,10 @@ def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = p
             group = names[first_scene : first_scene + config.scenes_per_shard]
             directory = root / split / f"shard-{shard_index:05d}"
             meta = _shard_complete(directory)
+            if meta is not None and meta.get("config_sha256") != digest:
+                if not force:
+                    raise refuse(_mismatch(f"shard {directory}", meta.get("config"), config_json))
+                meta = None  # rebuilt below
             if meta is None:
                 if max_new_shards is not None and written >= max_new_shards:
                     return None
@@ -525,16 +604,15 @@ def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = p
                 if not samples:
                     raise ValueError(f"scenes {group} are too short for one window of {config.window_frames} frames")
                 meta = write_shard(directory, samples, {"count": len(samples), "scenes": group, "windows": windows,
-                                                        "stats": dataclasses.asdict(stats)})
+                                                        "stats": dataclasses.asdict(stats), "config_sha256": digest,
+                                                        "config": config_json}, shapes)
                 written += 1
                 progress(f"[{split}] shard {shard_index} written: {len(group)} scenes, {meta['count']} sequences")
             else:
                 progress(f"[{split}] shard {shard_index} already complete: {meta['count']} sequences")
             total.add(WindowStats(**meta["stats"]))
-            shards.append({"name": directory.name, "count": meta["count"], "files": meta["files"]})
+            shards.append({"name": directory.name, "count": meta["count"], "files": meta["files"], "config_sha256": digest})
         manifest["splits"][split] = {"scenes": names, "sequences": total.sequences, "shards": shards,
                                      "stats": dataclasses.asdict(total), "summary": total.summary()}
-    tmp = root / f".tmp-manifest-{os.getpid()}.json"
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
-    os.replace(tmp, manifest_path)
+    _write_json_atomically(manifest_path, manifest)
     return manifest

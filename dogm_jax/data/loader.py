@@ -23,18 +23,25 @@ import threading
 import numpy as np
 
 from dogm_jax import geometry
-from dogm_jax.data.schema import FIELDS, SCHEMA_VERSION, SEMANTIC_SOURCES, TARGETS, file_sha256
-from dogm_jax.errors import DogmError
+from dogm_jax.data.schema import (
+    FIELDS,
+    SCHEMA_VERSION,
+    SEMANTIC_SOURCES,
+    SHARD_NAME,
+    SPLIT_NAME,
+    TARGETS,
+    DatasetError,
+    config_sha256,
+    field_shapes,
+    file_sha256,
+)
 from dogm_jax.grid import GridSpec
-
-
-class DatasetError(DogmError):
-    """A dataset on disk is missing, corrupt or of another schema (the message names the fix)."""
 
 
 def _rebuild_hint(root) -> str:
     return (f"rebuild it: python -m experiments.make_dataset --config <its config> --out {root} "
-            "(complete shards are kept; delete a corrupt shard's folder first)")
+            "(complete shards of the same config are kept; delete a corrupt shard's folder first; add --force for a "
+            "dataset of an older dogm_jax or another config)")
 
 
 class SequenceDataset:
@@ -46,15 +53,10 @@ class SequenceDataset:
         if not manifest_path.is_file():
             raise DatasetError(f"{manifest_path} not found: no complete dataset at {self.root}; {_rebuild_hint(self.root)}")
         try:
-            self.manifest = json.loads(manifest_path.read_text())
+            manifest = json.loads(manifest_path.read_text())
         except ValueError as error:
             raise DatasetError(f"{manifest_path} is not valid JSON ({error}); {_rebuild_hint(self.root)}") from None
-        version = self.manifest.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise DatasetError(f"{manifest_path} has schema version {version}, this dogm_jax reads version "
-                               f"{SCHEMA_VERSION}; {_rebuild_hint(self.root)}")
-        if split not in self.manifest["splits"]:
-            raise DatasetError(f"{self.root} has no split {split!r}; it has {sorted(self.manifest['splits'])}")
+        self.manifest = self._check_manifest(manifest_path, manifest, split)
         self.split = split
         self.verify = verify
         self.shards = self.manifest["splits"][split]["shards"]
@@ -62,6 +64,44 @@ class SequenceDataset:
         self._open: dict[int, dict[str, np.ndarray]] = {}
         self._window_lists: dict[int, list] = {}
         self._lock = threading.Lock()
+
+    def _check_manifest(self, path, manifest, split: str) -> dict:
+        """The manifest, checked for what the loader relies on (names the first problem)."""
+        hint = _rebuild_hint(self.root)
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("splits"), dict):
+            raise DatasetError(f"{path} is not a dataset manifest (a JSON object with schema_version, config and "
+                               f"splits); {hint}")
+        version = manifest.get("schema_version")
+        if version != SCHEMA_VERSION or not isinstance(version, int):
+            raise DatasetError(f"{path} has schema version {version!r} ({type(version).__name__}), this dogm_jax reads "
+                               f"version {SCHEMA_VERSION} (int); {hint}")
+        if split not in manifest["splits"]:
+            raise DatasetError(f"{self.root} has no split {split!r}; it has {sorted(manifest['splits'])}")
+        try:
+            config, info = manifest["config"], manifest["splits"][split]
+            shards, grid = info["shards"], manifest["network_grid"]
+            self._shapes = field_shapes(GridSpec(**grid).rows, GridSpec(**grid).cols, config["input_frames"],
+                                        config["num_targets"], config["max_vehicles"])
+            self._config_sha256 = config_sha256(config)
+            expected_count = int(info["sequences"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise DatasetError(f"{path} lacks or garbles {error} (split {split!r}); {hint}") from None
+        if not SPLIT_NAME.fullmatch(split):
+            raise DatasetError(f"{path}: split name {split!r} is not a plain name; {hint}")
+        names = [s.get("name") for s in shards]
+        if names != [f"shard-{i:05d}" for i in range(len(shards))] or not all(SHARD_NAME.fullmatch(n) for n in names):
+            raise DatasetError(f"{path}: split {split!r} lists shards {names}, expected shard-00000 ... "
+                               f"shard-{len(shards) - 1:05d} in order (a shard left out drops its data); {hint}")
+        if sum(int(s["count"]) for s in shards) != expected_count:
+            raise DatasetError(f"{path}: split {split!r} has {expected_count} sequences but its shards hold "
+                               f"{sum(int(s['count']) for s in shards)}; {hint}")
+        return manifest
+
+    def check_all(self) -> None:
+        """Open (and, with ``verify=True``, checksum) every shard now: a damaged split fails before
+        training starts rather than when it is first read."""
+        for index in range(len(self.shards)):
+            self._shard(index)
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
@@ -105,6 +145,14 @@ class SequenceDataset:
             if list(arrays[field].shape) != expected["shape"]:
                 raise DatasetError(f"{path} has shape {arrays[field].shape}, the manifest says {expected['shape']}; "
                                    f"{_rebuild_hint(self.root)}")
+            wanted = (int(shard["count"]), *self._shapes[field])
+            if arrays[field].dtype != np.dtype(FIELDS[field][0]) or arrays[field].shape != wanted:
+                raise DatasetError(f"{path} holds {arrays[field].dtype} {arrays[field].shape}, the schema says "
+                                   f"{FIELDS[field][0]} {wanted}; {_rebuild_hint(self.root)}")
+        recorded = shard.get("config_sha256")
+        if recorded != self._config_sha256:
+            raise DatasetError(f"{directory} was built with another config than the manifest's (config digest "
+                               f"{recorded} vs {self._config_sha256}): the dataset mixes builds; {_rebuild_hint(self.root)}")
         return arrays
 
     def _locate(self, index: int) -> tuple[int, int]:

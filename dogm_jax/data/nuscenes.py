@@ -32,8 +32,10 @@ What it reads (the public format; see ``shared/notes/nuscenes.md``):
   passed as ``splits_file``.
 
 Extracting what a scene needs from the tables takes over a minute on v1.0-trainval; the result
-(`SceneRecord` s, a few MB) is cached in ``cache_dir`` (default ``~/.cache/dogm_jax/nuscenes``),
-keyed by the dataroot's absolute path, the version and the sizes and times of its table files.
+(`SceneRecord` s, a few MB) is cached in ``cache_dir`` (default ``~/.cache/dogm_jax/nuscenes``)
+as plain JSON (data only: reading a cache file never runs code), keyed by the SHA-256 of the
+version's table files' contents, so a changed table is never served a stale index. A cache file
+that does not parse as an index is rebuilt.
 """
 
 from __future__ import annotations
@@ -44,12 +46,12 @@ import json
 import math
 import os
 import pathlib
-import pickle
 from typing import Sequence
 
 import numpy as np
 
 from dogm_jax import geometry
+from dogm_jax.checks import check_fields, text
 from dogm_jax.errors import DogmError
 from dogm_jax.scene import Annotations, Frame, Objects, Scene, VectorMap
 
@@ -88,7 +90,7 @@ TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "se
 EGO_SIZE = (4.084, 1.730, 1.562)  # length, width, height (m)
 EGO_CENTER_X = 1.3  # box centre ahead of the rear axle (m)
 MOVING_SPEED_MPS = 0.5
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: JSON, keyed by table contents
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +109,10 @@ class NuScenesConfig:
     splits_file: str = ""
     cache_dir: str = ""
 
+    def __post_init__(self):
+        check_fields(self, {"dataroot": text(), "version": text(nonempty=True), "train_split": text(nonempty=True),
+                            "val_split": text(nonempty=True), "splits_file": text(), "cache_dir": text()})
+
 
 class NuScenesError(DogmError):
     """A nuScenes folder is missing something the reader needs (the message names it)."""
@@ -117,7 +123,11 @@ class NuScenesError(DogmError):
 
 def quaternion_matrix(q) -> np.ndarray:
     """``(3, 3)`` rotation of a unit quaternion ``[w, x, y, z]`` (nuScenes' order)."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    q = np.asarray(q, np.float64)
+    norm = np.linalg.norm(q) if q.shape == (4,) else 0.0
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise NuScenesError(f"rotation {q.tolist()} is not a quaternion [w, x, y, z] of non-zero length")
+    w, x, y, z = q / norm
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
@@ -237,9 +247,21 @@ def load_tables(dataroot, version) -> dict[str, list[dict]]:
     return out
 
 
+class _Table(dict):
+    """A table's records by token; a token no record has is named in the error, with its table."""
+
+    def __init__(self, name: str, records: list[dict]):
+        super().__init__((r["token"], r) for r in records)
+        self.name = name
+
+    def __missing__(self, token):
+        raise NuScenesError(f"{self.name}.json has no record with token {token!r}, yet another table refers to it "
+                            "(tables of different versions mixed, or a truncated download?)")
+
+
 def build_index(tables: dict[str, list[dict]]) -> dict[str, SceneRecord]:
     """Extract every scene's sweeps, poses and keyframe boxes from the tables."""
-    by_token = {name: {r["token"]: r for r in records} for name, records in tables.items()}
+    by_token = {name: _Table(name, records) for name, records in tables.items()}
     lidar_sensors = {t for t, r in by_token["sensor"].items() if r["channel"] == "LIDAR_TOP"}
     lidar_calibrations = {t for t, r in by_token["calibrated_sensor"].items() if r["sensor_token"] in lidar_sensors}
     instance_index = {t: i for i, t in enumerate(r["token"] for r in tables["instance"])}
@@ -256,8 +278,12 @@ def build_index(tables: dict[str, list[dict]]) -> dict[str, SceneRecord]:
     def pose(sd):
         calib = by_token["calibrated_sensor"][sd["calibrated_sensor_token"]]
         ego = by_token["ego_pose"][sd["ego_pose_token"]]
-        global_from_ego = pose_matrix(ego["translation"], ego["rotation"])
-        return global_from_ego @ pose_matrix(calib["translation"], calib["rotation"]), global_from_ego
+        try:
+            global_from_ego = pose_matrix(ego["translation"], ego["rotation"])
+            return global_from_ego @ pose_matrix(calib["translation"], calib["rotation"]), global_from_ego
+        except NuScenesError as error:
+            raise NuScenesError(f"sample_data {sd['token']} (ego_pose {ego['token']}, calibrated_sensor "
+                                f"{calib['token']}): {error}") from None
 
     index = {}
     for scene in tables["scene"]:
@@ -310,25 +336,59 @@ def _velocity(ann, annotations, samples) -> tuple[float, float]:
 
 
 def _cache_key(dataroot, version) -> str:
+    """SHA-256 of the cache format and the contents of the version's table files."""
     tables = _table_dir(dataroot, version)
-    stats = [(name, (tables / f"{name}.json").stat().st_size, (tables / f"{name}.json").stat().st_mtime_ns)
-             for name in TABLES if (tables / f"{name}.json").is_file()]
-    text = json.dumps([CACHE_VERSION, str(pathlib.Path(dataroot).absolute()), version, stats])
-    return hashlib.sha256(text.encode()).hexdigest()[:20]
+    digest = hashlib.sha256(json.dumps([CACHE_VERSION, version]).encode())
+    for name in TABLES:
+        path = tables / f"{name}.json"
+        if path.is_file():
+            digest.update(name.encode())
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 22), b""):
+                    digest.update(block)
+    return digest.hexdigest()[:32]
+
+
+def _index_to_json(index: dict[str, SceneRecord]) -> dict:
+    def sweep(r: SweepRecord):
+        return [r.timestamp_us, r.filename, r.sensor_pose.tolist(), r.ego_pose.tolist()]
+
+    def box(b: BoxRecord):
+        return [b.instance, b.kind, b.category, list(b.center), b.yaw, list(b.size), list(b.velocity), b.moving]
+
+    return {"format": CACHE_VERSION, "scenes": [
+        {"name": r.name, "location": r.location, "sweeps": [sweep(w) for w in r.sweeps], "keyframe_us": list(r.keyframe_us),
+         "keyframe_boxes": [[box(b) for b in boxes] for boxes in r.keyframe_boxes]} for r in index.values()]}
+
+
+def _index_from_json(data: dict) -> dict[str, SceneRecord]:
+    """The index of `_index_to_json`'s output; raises ValueError / KeyError / TypeError if it is not one."""
+    if not isinstance(data, dict) or data.get("format") != CACHE_VERSION:
+        raise ValueError("not a nuScenes index cache of this format")
+    index = {}
+    for r in data["scenes"]:
+        sweeps = tuple(SweepRecord(int(t), str(f), np.asarray(sp, np.float64).reshape(4, 4), np.asarray(ep, np.float64).reshape(4, 4))
+                       for t, f, sp, ep in r["sweeps"])
+        boxes = tuple(tuple(BoxRecord(int(i), str(k), str(c), (float(ce[0]), float(ce[1])), float(y), tuple(map(float, sz)),
+                                      (float(v[0]), float(v[1])), None if m is None else bool(m))
+                            for i, k, c, ce, y, sz, v, m in frame) for frame in r["keyframe_boxes"])
+        index[str(r["name"])] = SceneRecord(str(r["name"]), str(r["location"]), sweeps, tuple(int(t) for t in r["keyframe_us"]), boxes)
+    return index
 
 
 def cached_index(dataroot, version, cache_dir=None) -> dict[str, SceneRecord]:
-    """`build_index` of the version's tables, cached (see the module docstring)."""
+    """`build_index` of the version's tables, cached as JSON (see the module docstring)."""
     directory = pathlib.Path(cache_dir or os.path.expanduser("~/.cache/dogm_jax/nuscenes"))
-    path = directory / f"{version}-{_cache_key(dataroot, version)}.pkl"
+    path = directory / f"{version}-{_cache_key(dataroot, version)}.json"
     if path.is_file():
-        with open(path, "rb") as f:
-            return pickle.load(f)
+        try:
+            return _index_from_json(json.loads(path.read_text()))
+        except (ValueError, KeyError, TypeError, IndexError):
+            pass  # damaged or foreign: rebuilt and rewritten below
     index = build_index(load_tables(dataroot, version))
     directory.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        pickle.dump(index, f)
+    tmp.write_text(json.dumps(_index_to_json(index)))
     os.replace(tmp, path)
     return index
 
@@ -386,9 +446,11 @@ def read_points(dataroot, filename: str) -> np.ndarray:
     if not path.is_file():
         raise NuScenesError(f"lidar file {path} is missing (sample_data lists it; are the samples/ and sweeps/ folders "
                             f"of this version unpacked under {dataroot}?)")
+    size = path.stat().st_size
+    if size == 0 or size % 20:
+        raise NuScenesError(f"{path} has {size} bytes: a .pcd.bin holds 5 float32 (x, y, z, intensity, ring) = 20 bytes "
+                            "per point and at least one point (a truncated or damaged download?)")
     raw = np.fromfile(path, np.float32)
-    if raw.size % 5:
-        raise NuScenesError(f"{path} has {raw.size} float32 values, not a multiple of 5 (x, y, z, intensity, ring)")
     return raw.reshape(-1, 5)[:, :3].copy()
 
 

@@ -8,9 +8,13 @@ Shapes per sequence are in `dogm_jax.data.build`'s module docstring (``h x w`` =
 from __future__ import annotations
 
 import hashlib
+import json
 import pathlib
+import re
 
-SCHEMA_VERSION = 1
+from dogm_jax.errors import DogmError
+
+SCHEMA_VERSION = 2  # 2: shards record the digest of the config that built them
 
 # name -> (dtype, encoding). Probabilities are stored as uint8 round(p * 255); binary masks as uint8 0/1.
 FIELDS = {
@@ -28,6 +32,9 @@ FIELDS = {
     "vehicle_perceived": ("uint8", "0/1"),
     "vehicle_dynamic": ("uint8", "0/1 moving at the present frame"),
 }
+# Names a manifest may use for splits and shards (nothing that reaches outside the dataset folder).
+SPLIT_NAME = re.compile(r"[A-Za-z0-9_-]+")
+SHARD_NAME = re.compile(r"shard-\d{5}")
 SEMANTIC_SOURCES = ("annotations", "detector")  # index 0 / 1 of the stored ``semantics`` field
 TARGETS = ("perceived", "all")  # the ``target_perceived`` / ``target_all`` fields
 
@@ -39,3 +46,35 @@ def file_sha256(path: pathlib.Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+class DatasetError(DogmError):
+    """A dataset on disk is missing, corrupt, mixed or of another schema (the message names the fix)."""
+
+
+def field_shapes(rows: int, cols: int, input_frames: int, num_targets: int, max_vehicles: int) -> dict[str, tuple]:
+    """Per-sequence shape of every field (the arrays of a shard have one more, leading, axis)."""
+    h, w, t, n, v = rows, cols, input_frames, num_targets, max_vehicles
+    return {
+        "dogm": (t, h, w, 3), "semantics": (len(SEMANTIC_SOURCES), t, h, w), "map": (h, w, 3),
+        "target_perceived": (n, h, w), "target_all": (n, h, w), "future_dogm": (n - 1, h, w, 3), "drivable": (h, w),
+        "other": (n, h, w), "vehicle_id": (v,), "vehicle_box": (v, n, 6), "vehicle_present": (v, n),
+        "vehicle_perceived": (v,), "vehicle_dynamic": (v,),
+    }
+
+
+def config_sha256(config_json: dict) -> str:
+    """The digest a shard records of the `BuildConfig` (as JSON) that made it."""
+    return hashlib.sha256(json.dumps(config_json, sort_keys=True).encode()).hexdigest()
+
+
+def config_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """``["seed: 7 -> 8", ...]``: the leaves in which two config JSONs differ."""
+    changes = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key, "<absent>"), new.get(key, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            changes += config_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            changes.append(f"{prefix}{key}: {a!r} -> {b!r}")
+    return changes

@@ -19,6 +19,8 @@ import dataclasses
 
 import numpy as np
 
+from dogm_jax.checks import check_fields, integer, interval, number
+from dogm_jax.errors import ConfigError
 from dogm_jax.scene import Frame
 
 SEMANTIC_RULES = ("static_or_dynamic", "occupied")
@@ -84,16 +86,13 @@ class DetectorConfig:
     false_positive_probability: float = 0.04
 
     def __post_init__(self):
-        for name in ("max_detection_probability", "false_positive_probability"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"DetectorConfig.{name} must be in [0, 1], got {getattr(self, name)}")
-        if not 0 < self.full_range_m < self.max_range_m:
-            raise ValueError("DetectorConfig needs 0 < full_range_m < max_range_m")
-        if self.min_returns < 0 or self.full_detection_returns < 1:
-            raise ValueError("DetectorConfig.min_returns must be >= 0 and full_detection_returns >= 1")
-        for name in ("position_noise_m", "position_noise_per_m", "yaw_noise_rad", "size_noise_fraction"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"DetectorConfig.{name} must be >= 0")
+        check_fields(self, {
+            "max_detection_probability": number(0, 1), "min_returns": integer(0), "full_detection_returns": integer(1),
+            "full_range_m": number(0, lo_open=True), "max_range_m": number(0, lo_open=True), "position_noise_m": number(0),
+            "position_noise_per_m": number(0), "yaw_noise_rad": number(0), "size_noise_fraction": number(0, 1),
+            "clutter_area_m2": interval(0.0), "false_positive_probability": number(0, 1)})
+        if not self.full_range_m < self.max_range_m:
+            raise ConfigError(f"DetectorConfig needs full_range_m < max_range_m, got {self.full_range_m} and {self.max_range_m}")
 
 
 def detect_vehicles(frame: Frame, config: DetectorConfig, rng: np.random.Generator) -> np.ndarray:

@@ -317,6 +317,9 @@ def check_scan(where: str, points, mask, sensor_pose):
     """Trace-time shape checks of one scan's inputs (see `step`)."""
     check_shape(where, "points", points, (None, 3), _POINTS_HINT)
     check_shape(where, "mask", mask, (points.shape[0],), "one flag per point (True = a real return)")
+    if jnp.asarray(mask).dtype != jnp.bool_:
+        raise ValueError(f"{where}: argument 'mask' must be a bool array (True = a real return), got "
+                         f"{jnp.asarray(mask).dtype}; convert it with mask.astype(bool) if nonzero means a return")
     check_shape(where, "sensor_pose", sensor_pose, (4, 4), "a 4x4 sensor -> grid transform")
 
 

@@ -8,10 +8,11 @@ policy) are static metadata. Pass it to `vmap` with ``in_axes=None``.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 
+from dogm_jax.checks import check_fields, flag, instance_of, integer, number
+from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free")
@@ -84,51 +85,27 @@ class FilterParams:
     birth_probability: float = 0.02
 
     def __post_init__(self):
-        # Leaves become tracers inside jit/vmap; only concrete Python values are checked.
-        if not isinstance(self.grid, GridSpec):
-            raise ValueError(f"FilterParams.grid must be a GridSpec, got {type(self.grid).__name__}")
-        for name in ("num_particles", "num_birth_particles", "num_azimuth_bins"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"FilterParams.{name} must be a positive integer, got {value!r}")
-        if self.num_azimuth_bins < 8:
-            raise ValueError(f"FilterParams.num_azimuth_bins must be >= 8, got {self.num_azimuth_bins}")
-        if not isinstance(self.no_return_is_free, bool):
-            raise ValueError("FilterParams.no_return_is_free must be a bool")
-        open_unit = ("occupied_mass", "free_mass_near", "free_mass_far", "birth_probability")
-        closed_unit = ("unknown_birth_dynamic_fraction", "appearance_dynamic_fraction", "vacated_free_fraction")
-        positive = ("max_range_m", "hit_range_std_m", "ageing_time_constant_s", "max_speed_mps", "unknown_birth_prior_mass")
-        non_negative = (
-            "min_range_m",
-            "velocity_noise_mps_per_sqrt_s",
-            "position_noise_m_per_sqrt_s",
-            "birth_velocity_std_mps",
-        )
-        for name in open_unit + closed_unit + positive + non_negative + (
-            "ground_max_height_m",
-            "obstacle_max_height_m",
-        ):
-            value = getattr(self, name)
-            if not _is_concrete_number(value):
-                continue
-            if not math.isfinite(value):
-                raise ValueError(f"FilterParams.{name} must be finite, got {value}")
-            if name in open_unit and not 0.0 < value < 1.0:
-                raise ValueError(f"FilterParams.{name} is a probability mass and must be in (0, 1), got {value}")
-            if name in closed_unit and not 0.0 <= value <= 1.0:
-                raise ValueError(f"FilterParams.{name} is a fraction and must be in [0, 1], got {value}")
-            if name in positive and not value > 0.0:
-                raise ValueError(f"FilterParams.{name} must be > 0, got {value}")
-            if name in non_negative and not value >= 0.0:
-                raise ValueError(f"FilterParams.{name} must be >= 0, got {value}")
+        # Data fields become tracers inside jit / vmap: they are checked when they hold plain values.
+        mass, fraction = number(0, 1, lo_open=True, hi_open=True), number(0, 1)
+        positive, non_negative = number(0, lo_open=True), number(0)
+        check_fields(self, {
+            "grid": instance_of(GridSpec), "num_particles": integer(1), "num_birth_particles": integer(1),
+            "num_azimuth_bins": integer(8), "no_return_is_free": flag(),
+            "min_range_m": non_negative, "max_range_m": positive, "ground_max_height_m": number(), "obstacle_max_height_m": number(),
+            "hit_range_std_m": positive, "occupied_mass": mass, "free_mass_near": mass, "free_mass_far": mass,
+            "ageing_time_constant_s": positive, "velocity_noise_mps_per_sqrt_s": non_negative,
+            "position_noise_m_per_sqrt_s": non_negative, "birth_velocity_std_mps": non_negative, "max_speed_mps": positive,
+            "unknown_birth_dynamic_fraction": fraction, "unknown_birth_prior_mass": positive,
+            "appearance_dynamic_fraction": fraction, "vacated_free_fraction": fraction, "birth_probability": mass,
+        }, skip_unless_concrete=tuple(f.name for f in dataclasses.fields(self) if f.name not in _STATIC_FIELDS))
         if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
             if self.min_range_m >= self.max_range_m:
-                raise ValueError(
+                raise ConfigError(
                     f"FilterParams.min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
                 )
         if _is_concrete_number(self.ground_max_height_m) and _is_concrete_number(self.obstacle_max_height_m):
             if self.ground_max_height_m >= self.obstacle_max_height_m:
-                raise ValueError(
+                raise ConfigError(
                     f"FilterParams.ground_max_height_m ({self.ground_max_height_m}) must be below "
                     f"obstacle_max_height_m ({self.obstacle_max_height_m})"
                 )

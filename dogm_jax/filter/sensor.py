@@ -63,8 +63,14 @@ def classify_points(points, mask, sensor_pose, params: FilterParams):
     """
     points = jnp.asarray(points, jnp.float32)
     sensor_pose = jnp.asarray(sensor_pose, jnp.float32)
-    pose_ok = jnp.all(jnp.isfinite(sensor_pose))
-    pose = jnp.where(pose_ok, sensor_pose, jnp.eye(4, dtype=jnp.float32))
+    finite_pose = jnp.all(jnp.isfinite(sensor_pose))
+    candidate = jnp.where(finite_pose, sensor_pose, jnp.eye(4, dtype=jnp.float32))
+    rotation = candidate[:3, :3]
+    # A rigid transform: orthonormal rotation (not scaled, sheared or mirrored), last row [0, 0, 0, 1].
+    rigid = (jnp.all(jnp.abs(rotation @ rotation.T - jnp.eye(3)) < 1e-3) & (jnp.linalg.det(rotation) > 0)
+             & jnp.all(jnp.abs(candidate[3] - jnp.array([0.0, 0.0, 0.0, 1.0])) < 1e-6))
+    pose_ok = finite_pose & rigid
+    pose = jnp.where(pose_ok, candidate, jnp.eye(4, dtype=jnp.float32))
     finite = jnp.all(jnp.isfinite(points), axis=-1)
     kept = mask & pose_ok
     valid = kept & finite

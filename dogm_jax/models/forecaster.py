@@ -16,12 +16,14 @@ the semantic input channel. Sizes are config values; `ForecasterConfig.paper` is
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from dogm_jax.checks import check_shape
+from dogm_jax.checks import check_fields, check_shape, flag, integer, tuple_of
+from dogm_jax.errors import ConfigError
 from dogm_jax.models.family import ModelFamily
 from dogm_jax.models.layers import Bottleneck, ConvLSTMCell, Decoder, DistributionModule, Encoder, SpatialGRU
 from dogm_jax.models.losses import forecast_loss
@@ -57,19 +59,20 @@ class ForecasterConfig:
     use_semantics: bool = True
 
     def __post_init__(self):
-        factor = 1
-        for s in self.encoder_strides:
-            if s not in (1, 2):
-                raise ValueError(f"ForecasterConfig.encoder_strides must be 1 or 2, got {self.encoder_strides}")
-            factor *= s
+        check_fields(self, {
+            "grid_size": integer(1), "input_frames": integer(1), "n_future": integer(1),
+            "encoder_widths": tuple_of(integer(1)), "encoder_strides": tuple_of(integer(1, 2)), "lstm_channels": integer(1),
+            "num_lstm": integer(1), "latent_dim": integer(1), "gru_layers": integer(1), "bottlenecks_per_gru": integer(0),
+            "distribution_downsample": integer(0), "use_map": flag(), "use_semantics": flag()})
+        if len(self.encoder_widths) != len(self.encoder_strides):
+            raise ConfigError(f"ForecasterConfig.encoder_widths {self.encoder_widths} and encoder_strides "
+                              f"{self.encoder_strides} need one entry per encoder stage each")
+        factor = math.prod(self.encoder_strides)
         if self.grid_size % factor:
-            raise ValueError(f"ForecasterConfig.grid_size {self.grid_size} is not divisible by the encoder's "
-                             f"downsampling {factor}")
+            raise ConfigError(f"ForecasterConfig.grid_size {self.grid_size} is not divisible by the encoder's "
+                              f"downsampling {factor}")
         if (self.grid_size // factor) % (2**self.distribution_downsample):
-            raise ValueError("ForecasterConfig.distribution_downsample halves the feature map too often for grid_size")
-        for name in ("input_frames", "n_future", "lstm_channels", "num_lstm", "latent_dim", "gru_layers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"ForecasterConfig.{name} must be >= 1")
+            raise ConfigError("ForecasterConfig.distribution_downsample halves the feature map too often for grid_size")
 
     @property
     def input_channels(self) -> int:

@@ -28,7 +28,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from dogm_jax.checks import check_shape
+from dogm_jax.checks import check_fields, check_shape, integer, number, one_of
+from dogm_jax.errors import ConfigError
 from dogm_jax.eval.postprocess import dogm_to_vehicles
 from dogm_jax.models.family import ModelFamily
 from dogm_jax.models.losses import ogm_loss
@@ -58,17 +59,14 @@ class OGMConfig:
     heads: int = 4
 
     def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"OGMConfig.kind must be one of {KINDS}, got {self.kind!r}")
+        check_fields(self, {
+            "kind": one_of(*KINDS), "grid_size": integer(1), "input_frames": integer(1), "n_future": integer(1),
+            "patch": integer(1), "hidden": integer(1), "num_layers": integer(1), "kernel": integer(1),
+            "decouple_weight": number(0), "attention_window": integer(1), "heads": integer(1)})
         if self.grid_size % self.patch:
-            raise ValueError(f"OGMConfig.grid_size {self.grid_size} is not divisible by patch {self.patch}")
-        for name in ("input_frames", "n_future", "patch", "hidden", "num_layers", "kernel", "attention_window", "heads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"OGMConfig.{name} must be >= 1")
+            raise ConfigError(f"OGMConfig.grid_size {self.grid_size} is not divisible by patch {self.patch}")
         if self.hidden % self.heads:
-            raise ValueError(f"OGMConfig.hidden {self.hidden} must be divisible by heads {self.heads}")
-        if self.decouple_weight < 0:
-            raise ValueError("OGMConfig.decouple_weight must be >= 0")
+            raise ConfigError(f"OGMConfig.hidden {self.hidden} must be divisible by heads {self.heads}")
 
     @classmethod
     def paper(cls, kind: str, **changes) -> "OGMConfig":

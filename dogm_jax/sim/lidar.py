@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dogm_jax.checks import check_fields, integer, number
+
 
 @dataclasses.dataclass(frozen=True)
 class LidarSpec:
@@ -38,8 +40,10 @@ class LidarSpec:
     dropout: float = 0.02
 
     def __post_init__(self):
-        if self.num_rings < 1 or self.num_azimuth < 1:
-            raise ValueError("LidarSpec.num_rings and num_azimuth must be >= 1")
+        elevation = number(-90.0, 90.0, lo_open=True, hi_open=True)
+        check_fields(self, {"num_rings": integer(1), "elevation_min_deg": elevation, "elevation_max_deg": elevation,
+                            "num_azimuth": integer(1), "max_range_m": number(0, lo_open=True), "range_noise_std_m": number(0),
+                            "dropout": number(0, 1, hi_open=True)})
         if not self.elevation_min_deg <= self.elevation_max_deg:
             raise ValueError("LidarSpec.elevation_min_deg must not exceed elevation_max_deg")
         if not (-90.0 < self.elevation_min_deg and self.elevation_max_deg < 90.0):

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from dogm_jax import geometry
+from dogm_jax.checks import check_fields, instance_of, interval, number, subset_of
 from dogm_jax.scene import Annotations, Frame, Objects, Scene
 from dogm_jax.sim.lidar import LidarSpec, cast_scan
 from dogm_jax.sim.traffic import SCENE_TYPES, URBAN_SCENE_TYPES, TrafficConfig, TrafficRecord, simulate_traffic
@@ -58,13 +59,12 @@ class SimConfig:
         return int(round(self.duration_s / self.frame_interval_s)) + 1
 
     def __post_init__(self):
-        unknown = set(self.scene_types) - set(SCENE_TYPES)
-        if not self.scene_types or unknown:
-            raise ValueError(f"SimConfig.scene_types must be a non-empty subset of {sorted(SCENE_TYPES)}, got {self.scene_types}")
-        for name in ("density_range", "speed_factor_range", "parking_range", "pedestrians_per_100m_range", "clutter_range"):
-            lo, hi = getattr(self, name)
-            if not lo <= hi:
-                raise ValueError(f"SimConfig.{name} must be (low, high) with low <= high, got {(lo, hi)}")
+        # The ranges are those the drawn TrafficConfig / WorldConfig accept.
+        check_fields(self, {"scene_types": subset_of(SCENE_TYPES), "duration_s": number(0, lo_open=True),
+                            "frame_interval_s": number(0, lo_open=True), "density_range": interval(0.25, 4.0),
+                            "speed_factor_range": interval(0.2, 2.0), "parking_range": interval(0.0, 1.0),
+                            "pedestrians_per_100m_range": interval(0.0), "clutter_range": interval(0.0),
+                            "lidar": instance_of(LidarSpec)})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,10 +13,13 @@ traffic keeps to the right and roundabouts turn counter-clockwise.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import warnings
 
 import numpy as np
+
+from dogm_jax.checks import check_fields, integer, number, one_of
 
 # Scene type -> (highway-env id, its configuration). Speeds are the env's own lane limits.
 SCENE_TYPES = {
@@ -56,18 +59,10 @@ class TrafficConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.scene_type not in SCENE_TYPES:
-            raise ValueError(f"TrafficConfig.scene_type {self.scene_type!r} is unknown; use one of {sorted(SCENE_TYPES)}")
-        if not self.duration_s > 0 or not self.frame_interval_s > 0:
-            raise ValueError("TrafficConfig.duration_s and frame_interval_s must be > 0")
-        if self.substeps < 1:
-            raise ValueError(f"TrafficConfig.substeps must be >= 1, got {self.substeps}")
-        if not 0.2 <= self.speed_factor <= 2.0:
-            raise ValueError(f"TrafficConfig.speed_factor must be in [0.2, 2], got {self.speed_factor}")
-        if not 0.25 <= self.density <= 4.0:
-            raise ValueError(f"TrafficConfig.density must be in [0.25, 4], got {self.density}")
-        if not 0.0 <= self.truck_fraction <= 1.0:
-            raise ValueError(f"TrafficConfig.truck_fraction must be in [0, 1], got {self.truck_fraction}")
+        check_fields(self, {
+            "scene_type": one_of(*SCENE_TYPES), "duration_s": number(0, lo_open=True), "frame_interval_s": number(0, lo_open=True),
+            "substeps": integer(1), "speed_factor": number(0.2, 2.0), "density": number(0.25, 4.0),
+            "truck_fraction": number(0, 1), "seed": integer(0)})
 
     @property
     def num_frames(self) -> int:
@@ -114,6 +109,55 @@ class TrafficRecord:
     speed: np.ndarray
     lanes: tuple[LaneGeometry, ...]
     ego_crashed: bool
+
+
+def _vehicle_classes() -> list[type]:
+    """Every road-object class highway-env has defined (its vehicles' behaviour lives in class attributes)."""
+    import highway_env  # noqa: F401  (imports every environment, and so every vehicle class)
+    from highway_env.vehicle.objects import RoadObject
+
+    found, todo = [], [RoadObject]
+    while todo:
+        cls = todo.pop()
+        if cls not in found:
+            found.append(cls)
+            todo.extend(cls.__subclasses__())
+    return found
+
+
+_PRISTINE: dict[type, dict] = {}
+
+
+@contextlib.contextmanager
+def pristine_traffic_engine():
+    """Run highway-env from its pristine class attributes, and leave them pristine afterwards.
+
+    highway-env changes class attributes of its vehicle types for the whole process: the
+    intersection environment sets `IDMVehicle.DISTANCE_WANTED` 10 -> 7, `COMFORT_ACC_MAX` 3 -> 6 and
+    `COMFORT_ACC_MIN` -5 -> -3 at every reset. So a scene simulated after an intersection scene
+    would differ from the same scene simulated first. Every class attribute of every road-object
+    class is snapshotted the first time (before any simulation) and restored on entry and exit,
+    which makes each scene a pure function of its config, whatever ran before it.
+    """
+    classes = _vehicle_classes()
+    for cls in classes:
+        _PRISTINE.setdefault(cls, dict(vars(cls)))
+    _restore(classes)
+    try:
+        yield
+    finally:
+        _restore(classes)
+
+
+def _restore(classes):
+    missing = object()
+    for cls in classes:
+        pristine, current = _PRISTINE[cls], vars(cls)
+        for name in [n for n in current if n not in pristine]:
+            delattr(cls, name)
+        for name, value in pristine.items():
+            if current.get(name, missing) is not value:
+                setattr(cls, name, value)
 
 
 def _make_env(config: TrafficConfig):
@@ -221,6 +265,11 @@ def simulate_traffic(config: TrafficConfig, region_margin_m: float = 90.0, cull_
     Vehicles farther than ``cull_radius_m`` from the ego and moving away from it are removed
     from the road (their tracks end); ``region_margin_m`` bounds the lane geometry kept around the ego's path.
     """
+    with pristine_traffic_engine():
+        return _simulate_traffic(config, region_margin_m, cull_radius_m)
+
+
+def _simulate_traffic(config: TrafficConfig, region_margin_m: float, cull_radius_m: float) -> TrafficRecord:
     from highway_env.vehicle.behavior import IDMVehicle
 
     env = _make_env(config)

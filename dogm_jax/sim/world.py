@@ -29,6 +29,7 @@ import dataclasses
 import numpy as np
 
 from dogm_jax import geometry
+from dogm_jax.checks import check_fields, flag, number
 from dogm_jax.geometry import polygon_cells
 from dogm_jax.grid import GridSpec
 from dogm_jax.scene import VectorMap
@@ -55,11 +56,8 @@ class WorldConfig:
     building_probability: float = 0.8
 
     def __post_init__(self):
-        for name in ("parking_probability", "building_probability"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"WorldConfig.{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.pedestrians_per_100m < 0 or self.clutter < 0:
-            raise ValueError("WorldConfig.pedestrians_per_100m and clutter must be >= 0")
+        check_fields(self, {"urban": flag(), "parking_probability": number(0, 1), "pedestrians_per_100m": number(0),
+                            "clutter": number(0), "building_probability": number(0, 1)})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -102,15 +102,21 @@ class MetricsLog:
     """``metrics.jsonl`` (one JSON object per log step / validation) and, with tensorboardX
     installed, TensorBoard scalars of the same values under ``tensorboard/``."""
 
-    def __init__(self, workdir: pathlib.Path, log=print):
-        self._file = open(workdir / "metrics.jsonl", "a")
+    def __init__(self, workdir: pathlib.Path, start_step: int, log=print):
+        # A run resumed at ``start_step`` drops what an interrupted run logged after it, so no step
+        # appears twice (in the JSON lines and in TensorBoard, through its purge_step).
+        path = workdir / "metrics.jsonl"
+        if path.exists():
+            kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= start_step]
+            path.write_text("".join(line + "\n" for line in kept))
+        self._file = open(path, "a")
         try:
             from tensorboardX import SummaryWriter
         except ImportError:
             self._board = None
             log("TensorBoard events off (pip install tensorboardX); metrics go to metrics.jsonl")
         else:
-            self._board = SummaryWriter(str(workdir / "tensorboard"))
+            self._board = SummaryWriter(str(workdir / "tensorboard"), purge_step=start_step + 1)
 
     def write(self, entry: dict):
         self._file.write(json.dumps(entry) + "\n")
@@ -135,12 +141,14 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     write_config_json(config, workdir)
     train_set = SequenceDataset(config.dataset_dir, "train")
     val_set = SequenceDataset(config.dataset_dir, "val")
+    for split in (train_set, val_set):  # every shard checked now, not an epoch later
+        split.check_all()
     steps_per_epoch = len(train_set) // t.batch_size
     if steps_per_epoch == 0:
         raise ValueError(f"the train split has {len(train_set)} sequences, fewer than batch_size {t.batch_size}")
     tx = make_tx(t, steps_per_epoch)
     graphdef, state = steps.create_state(config.model, tx, t.seed)
-    checkpointer = Checkpointer(workdir, keep_latest=t.keep_checkpoints)
+    checkpointer = Checkpointer(workdir, keep_latest=t.keep_checkpoints, log=log)
     record = {"config": config.to_json(), "epoch": 0, "batch": 0}
     if checkpointer.latest_step() is not None:
         state, saved = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state))
@@ -162,7 +170,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
         place = lambda b: b
     eval_fn = make_eval_fn(graphdef, config.model, _loss_config(t))
     keys = family_of(config.model).batch_keys
-    metrics_log = MetricsLog(workdir, log)
+    metrics_log = MetricsLog(workdir, int(state.step), log)
     start_time = time.perf_counter()
     status, val = "finished", None
     step = int(state.step)  # tracked on the host: reading state.step would wait for the device
