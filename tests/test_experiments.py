@@ -52,7 +52,7 @@ def test_compare_ablation_figures_and_report(tiny_setup):
 
     paths = figures.run(tiny_setup, [0], samples=2, log=log.append)
     assert paths[0].stat().st_size > 10_000
-    with pytest.raises(SystemExit, match="not a validation sequence"):
+    with pytest.raises(ConfigError, match="not a validation sequence"):
         figures.run(tiny_setup, [5], log=log.append)
     # Rerunning reuses every trained model.
     before = sum("training " in line for line in log)

@@ -235,20 +235,24 @@ def test_a_dataset_builds_from_nuscenes_through_make_dataset(tiny_nuscenes, tmp_
     splits.write_text(json.dumps({"train": ["scene-0061"], "val": ["scene-0103"]}))
     config_file = tmp_path / "nuscenes_tiny.py"
     config_file.write_text(f'''
+from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.build import BuildConfig
 from dogm_jax.data.nuscenes import NuScenesConfig
 from dogm_jax.filter import FilterParams
 from dogm_jax.grid import GridSpec
+from experiments.configs import notebook
 
 
 def get_config():
-    return BuildConfig(name="nuscenes-tiny", source="nuscenes",
+    data = BuildConfig(name="nuscenes-tiny", source="nuscenes",
                        nuscenes=NuScenesConfig(dataroot={str(root)!r}, version="{VERSION}", train_split="train",
                                                val_split="val", splits_file={str(splits)!r},
                                                cache_dir={str(tmp_path / "cache")!r}),
                        filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.5), num_particles=2**13,
                                            num_birth_particles=2**11, num_azimuth_bins=360),
                        warmup_frames=5, network_size=32, scenes_per_shard=1)
+    return ExperimentConfig(data=data, model=notebook.get_config("tiny").model, train=TrainConfig(),
+                            dataset_dir="unused: --out names the folder")
 ''')
     out = tmp_path / "dataset"
     make_dataset.main(["--config", str(config_file), "--out", str(out)])

@@ -123,8 +123,12 @@ class MetricsLog:
         self._file.flush()
         if self._board is not None:
             for name, value in entry.items():
+                tag = name if name.startswith("val_") else f"train/{name}"
                 if name not in ("step", "epoch") and isinstance(value, (int, float)):
-                    self._board.add_scalar(name if name.startswith("val_") else f"train/{name}", value, entry["step"])
+                    self._board.add_scalar(tag, value, entry["step"])
+                elif isinstance(value, list):  # per future step t+0.5 ... t+2.5 s
+                    for k, v in enumerate(value):
+                        self._board.add_scalar(f"{tag}/t+{0.5 * (k + 1):.1f}s", v, entry["step"])
             self._board.flush()
 
     def close(self):
