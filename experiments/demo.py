@@ -45,7 +45,8 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
           f"{s['summary']['detector_precision']:.2f} |" for split, s in manifest["splits"].items()], "",
         "## Forecasts against OGM baselines", "",
         "Soft-IoU averaged over t+0.5 ... t+2.5 s; retention: the share of vehicles perceived in the input that "
-        "have some predicted cell (p > 0.1) inside their box at 2.5 s. All annotated vehicles are the target.", "",
+        "have some predicted cell (p > 0.1) inside their box at 2.5 s, of those whose box is on the grid then; IoU@0.5: p >= 0.5. "
+        "All annotated vehicles are the target.", "",
         table,
         f"![dynamic retention per step]({relative(setup.out / 'compare_ogm' / 'fig4_dynamic_retention.png')})", "",
         "## Example forecasts", "",

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from dogm_jax.eval import metrics
+from dogm_jax.grid import GridSpec
 
 
 def accumulate(batches):
@@ -55,7 +56,7 @@ def test_streaming_counts_match_a_brute_force_implementation():
     counts = accumulate([(p[:2], y[:2]), (p[2:5], y[2:5]), (p[5:], y[5:])])  # pooled over batches
     for t in range(3):
         assert metrics.pr_auc(counts)[t] == pytest.approx(brute_force_pr_auc(p[:, t], y[:, t]), abs=1e-5)
-        predicted = p[:, t] >= metrics.thresholds()[np.argmin(np.abs(metrics.thresholds() - 0.5))]
+        predicted = p[:, t] >= 0.5  # exactly, not the nearest PR-AUC threshold
         tp = np.sum(predicted & (y[:, t] > 0))
         iou = tp / (np.sum(predicted) + np.sum(y[:, t]) - tp)
         assert metrics.iou_at(counts, 0.5)[t] == pytest.approx(iou, rel=1e-6)
@@ -129,3 +130,35 @@ def test_ogm_to_vehicles_keeps_only_drivable_non_other_cells_near_vehicles():
     vehicles[0, 0, 4, 4], vehicles[0, 0, 4, 1] = 0, 1
     out = np.asarray(ogm_to_vehicles(dogm, drivable, other, vehicles, resolution_m=0.5, radius_m=1.0))
     assert out[0, 0, :, 0].max() == 0 and out[0, 0, 4, 1] == pytest.approx(0.7) and out[0, 0, :, 5:].max() == 0
+
+
+def test_iou_thresholds_exactly_at_one_half():
+    # A forecast of 0.497 on every target cell: below 0.5, so nothing is positive (the nearest of
+    # the 100 PR-AUC thresholds, 0.4949, used to count it and score IoU 1.0).
+    y = np.zeros((1, 1, 4, 4), np.float32)
+    y[0, 0, :2] = 1
+    counts = metrics.update_counts(metrics.empty_counts(1), np.where(y > 0, 0.497, 0.0).astype(np.float32), y)
+    assert metrics.iou_at(counts, 0.5)[0] == 0.0
+    counts = metrics.update_counts(metrics.empty_counts(1), np.where(y > 0, 0.5, 0.0).astype(np.float32), y)
+    assert metrics.iou_at(counts, 0.5)[0] == 1.0  # p >= 0.5 is positive
+    with pytest.raises(ValueError, match="counted exactly at \\(0.5,\\), not at 0.3"):
+        metrics.iou_at(counts, 0.3)
+
+
+def test_retention_counts_only_vehicles_whose_box_is_on_the_grid():
+    # An all-ones forecast; one perceived vehicle inside the 60 x 60 m grid and one 80 m ahead:
+    # retention 1.0 (it used to be 0.5: the vehicle off the grid counted as lost).
+    grid = GridSpec(-10.0, 50.0, -30.0, 30.0, 1.0)
+    boxes = np.zeros((1, 2, 1, 6), np.float32)
+    boxes[0, 0, 0] = (20.0, 0.0, 0.0, 4.5, 1.9, 1.5)
+    boxes[0, 1, 0] = (80.0, 0.0, 0.0, 4.5, 1.9, 1.5)
+    present, perceived, dynamic = np.ones((1, 2, 1), np.uint8), np.ones((1, 2), np.uint8), np.ones((1, 2), np.uint8)
+    counts = metrics.update_retention(metrics.empty_retention(1), np.ones((1, 1, 60, 60), np.float32), boxes, present,
+                                      perceived, dynamic, grid=grid)
+    assert np.asarray(counts.total)[metrics.DYNAMIC, 0] == 1
+    assert metrics.retention(counts)[metrics.DYNAMIC, 0] == 1.0
+    # A box half over the far edge still counts (it covers cells of the grid).
+    boxes[0, 1, 0, 0] = 50.5
+    counts = metrics.update_retention(metrics.empty_retention(1), np.ones((1, 1, 60, 60), np.float32), boxes, present,
+                                      perceived, dynamic, grid=grid)
+    assert np.asarray(counts.total)[metrics.DYNAMIC, 0] == 2

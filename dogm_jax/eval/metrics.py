@@ -4,16 +4,20 @@ All counts are **pooled over the dataset** (summed over every cell of every samp
 ratio is taken), per future step; not averaged per sample.
 
 - soft-IoU: ``sum(p * y) / sum(p + y - p * y)`` (p in [0, 1], y binary; 0 where both sums vanish).
-- IoU at a threshold: ``TP / (TP + FP + FN)`` with ``p >= threshold`` as positive.
+- IoU at a threshold: ``TP / (TP + FP + FN)`` with ``p >= threshold`` as positive, counted at
+  exactly the thresholds of ``IOU_THRESHOLDS`` (0.5), independent of the PR-AUC thresholds (the
+  nearest of those to 0.5 is 0.4949: a forecast of 0.497 is not a positive).
 - PR-AUC over 100 linearly spaced thresholds in [0, 1]: the area under the precision-recall
   curve traced by them, step-wise (average precision): ``sum_k (R_k - R_{k+1}) * P_k`` with
   thresholds rising in k and ``R_100 = 0``. (Trapezoids closed at (recall 0, precision 1) would
   give a constant predictor ``(1 + base rate) / 2`` instead of the base rate.) This equals
   scikit-learn's ``average_precision_score`` of the probabilities floored to the thresholds.
 - Vehicle retention (`RetentionCounts`): per vehicle perceived in the input (the ego is not
-  among the dataset's vehicles), per future step where it is present: is any cell with
-  ``p > 0.1`` inside its ground-truth box (cell centre inside)? Pooled over all vehicles of the
-  dataset, separately for dynamic and static ones (moving or not at the present frame).
+  among the dataset's vehicles), per future step where it is present **and its ground-truth box
+  covers at least one cell of the prediction grid** (a vehicle that has left the grid cannot be
+  retained by any method, so it is not counted): is any cell with ``p > 0.1`` inside its box
+  (cell centre inside)? Pooled over all vehicles of the dataset, separately for dynamic and
+  static ones (moving or not at the present frame).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from dogm_jax import geometry
 from dogm_jax.grid import GridSpec
 
 NUM_THRESHOLDS = 100
+IOU_THRESHOLDS = (0.5,)  # thresholds whose IoU is counted exactly (`iou_at`)
 
 
 class OccupancyCounts(NamedTuple):
@@ -39,6 +44,8 @@ class OccupancyCounts(NamedTuple):
     true_positive: jax.Array  # (T, NUM_THRESHOLDS)
     false_positive: jax.Array
     positives: jax.Array  # (T,) number of target cells
+    exact_true_positive: jax.Array  # (T, len(IOU_THRESHOLDS)): p >= each exact threshold
+    exact_false_positive: jax.Array
 
 
 def thresholds() -> np.ndarray:
@@ -50,7 +57,8 @@ def empty_counts(num_steps: int) -> OccupancyCounts:
     """Zero counts for ``num_steps`` future steps (start of a `update_counts` stream)."""
     z = jnp.zeros((num_steps,), jnp.float32)
     zt = jnp.zeros((num_steps, NUM_THRESHOLDS), jnp.float32)
-    return OccupancyCounts(z, z, zt, zt, z)
+    ze = jnp.zeros((num_steps, len(IOU_THRESHOLDS)), jnp.float32)
+    return OccupancyCounts(z, z, zt, zt, z, ze, ze)
 
 
 @jax.jit
@@ -69,12 +77,15 @@ def update_counts(counts: OccupancyCounts, probabilities, targets) -> OccupancyC
     hist_pos = jnp.zeros((p.shape[1] * NUM_THRESHOLDS,), jnp.float32).at[flat].add(y.reshape(-1))
     hist_neg = jnp.zeros((p.shape[1] * NUM_THRESHOLDS,), jnp.float32).at[flat].add(1.0 - y.reshape(-1))
     suffix = lambda h: jnp.cumsum(h.reshape(p.shape[1], NUM_THRESHOLDS)[:, ::-1], axis=1)[:, ::-1]
+    above = p[..., None] >= jnp.asarray(IOU_THRESHOLDS, jnp.float32)  # (B, T, cells, K)
     return OccupancyCounts(
         counts.soft_intersection + inter,
         counts.soft_union + union,
         counts.true_positive + suffix(hist_pos),
         counts.false_positive + suffix(hist_neg),
         counts.positives + jnp.sum(y, axis=(0, 2)),
+        counts.exact_true_positive + jnp.sum(above * y[..., None], axis=(0, 2)),
+        counts.exact_false_positive + jnp.sum(above * (1.0 - y[..., None]), axis=(0, 2)),
     )
 
 
@@ -85,10 +96,13 @@ def soft_iou(counts: OccupancyCounts) -> np.ndarray:
 
 
 def iou_at(counts: OccupancyCounts, threshold: float = 0.5) -> np.ndarray:
-    """``(T,)`` pooled IoU with ``p >= threshold`` (the nearest of the 100 thresholds)."""
-    k = int(np.argmin(np.abs(thresholds() - threshold)))
-    tp = np.asarray(counts.true_positive)[:, k]
-    fp = np.asarray(counts.false_positive)[:, k]
+    """``(T,)`` pooled IoU with ``p >= threshold`` exactly (one of `IOU_THRESHOLDS`)."""
+    if threshold not in IOU_THRESHOLDS:
+        raise ValueError(f"IoU is counted exactly at {IOU_THRESHOLDS}, not at {threshold}; add it to "
+                         "dogm_jax.eval.metrics.IOU_THRESHOLDS")
+    k = IOU_THRESHOLDS.index(threshold)
+    tp = np.asarray(counts.exact_true_positive)[:, k]
+    fp = np.asarray(counts.exact_false_positive)[:, k]
     fn = np.asarray(counts.positives) - tp
     denominator = tp + fp + fn
     return np.where(denominator > 0, tp / np.maximum(denominator, 1e-12), 0.0)
@@ -113,7 +127,7 @@ class RetentionCounts(NamedTuple):
     """Pooled vehicle counts ``(2, T)``: rows [dynamic, static], per future step."""
 
     retained: jax.Array  # vehicles with some p > threshold cell inside their box
-    total: jax.Array  # vehicles perceived in the input and present at the step
+    total: jax.Array  # vehicles perceived in the input, present at the step, with a box on the grid
 
 
 def empty_retention(num_steps: int) -> RetentionCounts:
@@ -141,11 +155,13 @@ def update_retention(counts: RetentionCounts, probabilities, boxes, present, per
 
     def box_hit(box_and_frame):
         box, frame = box_and_frame
-        return jnp.any(geometry.box_masks(grid, box[None])[0] & hot[frame])
+        cells = geometry.box_masks(grid, box[None])[0]
+        return jnp.any(cells & hot[frame]), jnp.any(cells)
 
     # Boxes in chunks of 256 (lax.map): all (B * V * T, H, W) masks at once would not fit at 256 x 256.
-    hit = jax.lax.map(box_hit, (flat_boxes, frame_of_box), batch_size=256).reshape(b, v, t)
-    counted = (jnp.asarray(present) > 0) & (jnp.asarray(perceived) > 0)[..., None]  # (B, V, T)
+    hit, on_grid = jax.lax.map(box_hit, (flat_boxes, frame_of_box), batch_size=256)
+    hit, on_grid = hit.reshape(b, v, t), on_grid.reshape(b, v, t)
+    counted = (jnp.asarray(present) > 0) & (jnp.asarray(perceived) > 0)[..., None] & on_grid  # (B, V, T)
     is_dynamic = (jnp.asarray(dynamic) > 0)[..., None]
     rows = lambda x: jnp.stack([jnp.sum(x & is_dynamic, axis=(0, 1)), jnp.sum(x & ~is_dynamic, axis=(0, 1))]).astype(jnp.float32)
     return RetentionCounts(counts.retained + rows(counted & hit), counts.total + rows(counted))
