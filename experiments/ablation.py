@@ -16,7 +16,8 @@ from experiments import common
 
 VARIANTS = ("dogm", "dogm_map", "dogm_semantics", "ours")
 LABELS = {"dogm": "DOGM", "dogm_map": "DOGM + Map", "dogm_semantics": "DOGM + Semantics", "ours": "DOGM + Map + Semantics"}
-COLUMNS = [("method", "input", ""), ("iou_mean", "IoU@0.5", ".3f"), ("pr_auc_mean", "PR-AUC", ".3f"),
+COLUMNS = [("method", "input", ""), ("iou_mean", "IoU@0.5", ".3f"), ("iou_mean_ci95", "95 % CI", ".3f"),
+           ("pr_auc_mean", "PR-AUC", ".3f"), ("pr_auc_mean_ci95", "95 % CI", ".3f"),
            ("soft_iou_mean", "soft-IoU", ".3f")]
 
 

@@ -255,4 +255,6 @@ def _format(value, fmt: str) -> str:
         return "-"
     if isinstance(value, float) and value != value:  # NaN: nothing was counted
         return "n/a"
+    if isinstance(value, list):  # an interval
+        return "[" + ", ".join(_format(v, fmt) for v in value) + "]"
     return format(value, fmt) if fmt else str(value)

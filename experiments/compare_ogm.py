@@ -33,6 +33,7 @@ LABELS = {
 COLUMNS = [
     ("method", "method", ""),
     ("soft_iou_mean", "soft-IoU (0.5-2.5 s)", ".3f"),
+    ("soft_iou_mean_ci95", "95 % CI (bootstrap over sequences)", ".3f"),
     ("retention_dynamic_at_2.5s", "dynamic retained @2.5 s", ".3f"),
     ("retention_static_at_2.5s", "static retained @2.5 s", ".3f"),
     ("iou_mean", "IoU@0.5", ".3f"),

@@ -1,5 +1,6 @@
 """The pooled occupancy metrics against hand computations and a brute-force re-implementation."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -162,3 +163,23 @@ def test_retention_counts_only_vehicles_whose_box_is_on_the_grid():
     counts = metrics.update_retention(metrics.empty_retention(1), np.ones((1, 1, 60, 60), np.float32), boxes, present,
                                       perceived, dynamic, grid=grid)
     assert np.asarray(counts.total)[metrics.DYNAMIC, 0] == 2
+
+
+def test_per_sequence_counts_sum_to_the_pooled_ones_and_bootstrap_intervals_cover_them():
+    rng = np.random.default_rng(3)
+    y = (rng.uniform(size=(12, 2, 8, 8)) < 0.2).astype(np.float32)
+    p = np.clip(0.5 * y + rng.uniform(size=y.shape) * 0.6, 0, 1).astype(np.float32)
+    pooled = metrics.update_counts(metrics.empty_counts(2), p, y)
+    per_sequence = jax.device_get(metrics.sample_counts(p, y))
+    for a, b in zip(pooled, per_sequence):
+        np.testing.assert_allclose(np.asarray(b).sum(0), np.asarray(a), rtol=1e-5)
+    statistic = lambda c: metrics.soft_iou(c).mean(-1)
+    low, high = metrics.bootstrap_interval(per_sequence, statistic)
+    value = float(statistic(pooled))
+    assert low < value < high and high - low < 0.2
+    # Identical sequences leave no uncertainty; more sequences of the same kind narrow the interval.
+    same = jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[:1], 12, axis=0), per_sequence)
+    assert metrics.bootstrap_interval(same, statistic)[0] == pytest.approx(metrics.bootstrap_interval(same, statistic)[1])
+    more = jax.tree_util.tree_map(lambda a: np.concatenate([np.asarray(a)] * 4), per_sequence)
+    low4, high4 = metrics.bootstrap_interval(more, statistic)
+    assert high4 - low4 < 0.7 * (high - low)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -79,6 +80,7 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
     """
     grid = dataset.network_grid
     counts, kept = metrics.empty_counts(n_future), metrics.empty_retention(n_future)
+    per_sequence: list[tuple] = []  # (OccupancyCounts, RetentionCounts) of each batch, a leading (B,) axis
     scalar_sums: dict[str, float] = {}
     done = 0
     for batch in dataset.batches(batch_size, shuffle=False, drop_remainder=False, semantic_source=semantic_source,
@@ -86,8 +88,10 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
         out = predict(batch)
         vehicles = out["vehicles"]
         counts = metrics.update_counts(counts, vehicles, batch["y"][:, 1:])
-        kept = metrics.update_retention(kept, vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
-                                        batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
+        samples = metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
+                                           batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
+        kept = metrics.RetentionCounts(kept.retained + samples.retained.sum(0), kept.total + samples.total.sum(0))
+        per_sequence.append(jax.device_get((metrics.sample_counts(vehicles, batch["y"][:, 1:]), samples)))
         n = len(batch["index"])
         for name, value in out.items():
             if name != "vehicles":
@@ -95,16 +99,32 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
         done += n
         if progress:
             progress(done, len(dataset))
-    return summarize(counts, kept, {name: total / max(done, 1) for name, total in scalar_sums.items()}, done)
+    stacked = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *per_sequence) if per_sequence else None
+    return summarize(counts, kept, {name: total / max(done, 1) for name, total in scalar_sums.items()}, done, stacked)
 
 
-def summarize(counts: metrics.OccupancyCounts, kept: metrics.RetentionCounts, scalars: dict, sequences: int) -> dict:
+# The headline numbers of a table, each as a function of counts with leading axes.
+HEADLINES = {
+    "soft_iou_mean": lambda c, k: metrics.soft_iou(c).mean(-1),
+    "iou_mean": lambda c, k: metrics.iou_at(c, 0.5).mean(-1),
+    "pr_auc_mean": lambda c, k: metrics.pr_auc(c).mean(-1),
+    "retention_dynamic_at_2.5s": lambda c, k: metrics.retention(k)[..., metrics.DYNAMIC, -1],
+    "retention_static_at_2.5s": lambda c, k: metrics.retention(k)[..., metrics.STATIC, -1],
+}
+
+
+def summarize(counts: metrics.OccupancyCounts, kept: metrics.RetentionCounts, scalars: dict, sequences: int,
+              per_sequence: tuple | None = None) -> dict:
     """Per-step lists (t+0.5 ... t+2.5 s) and horizon summaries.
 
     ``soft_iou`` / ``iou`` (at 0.5) / ``pr_auc`` and their ``*_mean`` over the steps (Table I's
     "over the 2.5 s horizon" is the soft-IoU mean); ``retention_dynamic`` / ``retention_static``
     per step and ``*_at_2.5s``; ``vehicles_dynamic`` / ``vehicles_static``: how many vehicles
-    were counted at 2.5 s; ``sequences``; plus the averaged scalars (e.g. ``loss``).
+    were counted at 2.5 s; ``sequences``; plus the averaged scalars (e.g. ``loss``). With
+    ``per_sequence`` (the `run_evaluation` counts of each sequence), each of `HEADLINES` also gets
+    ``<name>_ci95``, the 95 % bootstrap interval of the pooled value over sequences (1,000
+    resamples, seed 0), and ``<name>_per_sequence``, the mean of the per-sequence values (NaN
+    sequences, e.g. without a dynamic vehicle, left out).
     """
     fractions = metrics.retention(kept)
     totals = np.asarray(kept.total)
@@ -117,5 +137,15 @@ def summarize(counts: metrics.OccupancyCounts, kept: metrics.RetentionCounts, sc
         "retention_dynamic_at_2.5s": float(fractions[metrics.DYNAMIC, -1]),
         "retention_static_at_2.5s": float(fractions[metrics.STATIC, -1]),
         "vehicles_dynamic": int(totals[metrics.DYNAMIC, -1]), "vehicles_static": int(totals[metrics.STATIC, -1]),
-        "sequences": sequences, **scalars,
+        "sequences": sequences, **scalars, **(_intervals(per_sequence) if per_sequence is not None else {}),
     }
+
+
+def _intervals(per_sequence: tuple) -> dict:
+    out = {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for name, statistic in HEADLINES.items():
+            out[f"{name}_ci95"] = list(metrics.bootstrap_interval(per_sequence, lambda t: statistic(*t)))
+            values = np.asarray(statistic(*per_sequence), np.float64)
+            out[f"{name}_per_sequence"] = float(np.nanmean(values)) if np.any(np.isfinite(values)) else float("nan")
+    return out

@@ -18,6 +18,11 @@ ratio is taken), per future step; not averaged per sample.
   retained by any method, so it is not counted): is any cell with ``p > 0.1`` inside its box
   (cell centre inside)? Pooled over all vehicles of the dataset, separately for dynamic and
   static ones (moving or not at the present frame).
+
+Uncertainty (`bootstrap_interval`): a pooled metric recomputed on sequence sets resampled with
+replacement; `sample_counts` / `sample_retention` give the per-sequence counts it resamples
+(their sum over sequences is the pooled count). Every metric function here takes counts with
+any leading axes (sequences, resamples).
 """
 
 from __future__ import annotations
@@ -89,6 +94,13 @@ def update_counts(counts: OccupancyCounts, probabilities, targets) -> OccupancyC
     )
 
 
+@jax.jit
+def sample_counts(probabilities, targets) -> OccupancyCounts:
+    """`update_counts` of each sample alone: counts with a leading ``(B,)`` axis."""
+    num_steps = probabilities.shape[1]
+    return jax.vmap(lambda p, y: update_counts(empty_counts(num_steps), p[None], y[None]))(probabilities, targets)
+
+
 def soft_iou(counts: OccupancyCounts) -> np.ndarray:
     """``(T,)`` pooled soft-IoU."""
     inter, union = np.asarray(counts.soft_intersection), np.asarray(counts.soft_union)
@@ -101,8 +113,8 @@ def iou_at(counts: OccupancyCounts, threshold: float = 0.5) -> np.ndarray:
         raise ValueError(f"IoU is counted exactly at {IOU_THRESHOLDS}, not at {threshold}; add it to "
                          "dogm_jax.eval.metrics.IOU_THRESHOLDS")
     k = IOU_THRESHOLDS.index(threshold)
-    tp = np.asarray(counts.exact_true_positive)[:, k]
-    fp = np.asarray(counts.exact_false_positive)[:, k]
+    tp = np.asarray(counts.exact_true_positive)[..., k]
+    fp = np.asarray(counts.exact_false_positive)[..., k]
     fn = np.asarray(counts.positives) - tp
     denominator = tp + fp + fn
     return np.where(denominator > 0, tp / np.maximum(denominator, 1e-12), 0.0)
@@ -111,12 +123,12 @@ def iou_at(counts: OccupancyCounts, threshold: float = 0.5) -> np.ndarray:
 def pr_auc(counts: OccupancyCounts) -> np.ndarray:
     """``(T,)`` area under the precision-recall curve over the 100 thresholds."""
     tp, fp = np.asarray(counts.true_positive, np.float64), np.asarray(counts.false_positive, np.float64)
-    positives = np.asarray(counts.positives, np.float64)[:, None]
+    positives = np.asarray(counts.positives, np.float64)[..., None]
     recall = np.where(positives > 0, tp / np.maximum(positives, 1e-12), 0.0)
     precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1e-12), 1.0)
-    # Thresholds rise along axis 1, so recall falls to 0 beyond the last one.
-    recall_next = np.concatenate([recall[:, 1:], np.zeros_like(recall[:, :1])], axis=1)
-    return np.sum((recall - recall_next) * precision, axis=1)
+    # Thresholds rise along the last axis, so recall falls to 0 beyond the last one.
+    recall_next = np.concatenate([recall[..., 1:], np.zeros_like(recall[..., :1])], axis=-1)
+    return np.sum((recall - recall_next) * precision, axis=-1)
 
 
 RETENTION_THRESHOLD = 0.1
@@ -137,16 +149,9 @@ def empty_retention(num_steps: int) -> RetentionCounts:
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "threshold"))
-def update_retention(counts: RetentionCounts, probabilities, boxes, present, perceived, dynamic, *, grid: GridSpec,
+def sample_retention(probabilities, boxes, present, perceived, dynamic, *, grid: GridSpec,
                      threshold: float = RETENTION_THRESHOLD) -> RetentionCounts:
-    """Add a batch.
-
-    Args:
-      probabilities: ``(B, T, H, W[, 1])`` predicted vehicle occupancy on ``grid``.
-      boxes: ``(B, V, T, >=5)`` vehicle boxes (grid frame) at the same T steps; present
-        ``(B, V, T)``; perceived, dynamic ``(B, V)`` (0/1; padding slots are not perceived).
-      grid: the grid of ``probabilities`` (`SequenceDataset.network_grid`).
-    """
+    """Each sample's vehicle counts: `RetentionCounts` of ``(B, 2, T)`` (arguments as `update_retention`)."""
     b, t = probabilities.shape[:2]
     hot = probabilities.reshape((b * t,) + grid.shape) > threshold  # (B * T, H, W)
     v = boxes.shape[1]
@@ -163,11 +168,46 @@ def update_retention(counts: RetentionCounts, probabilities, boxes, present, per
     hit, on_grid = hit.reshape(b, v, t), on_grid.reshape(b, v, t)
     counted = (jnp.asarray(present) > 0) & (jnp.asarray(perceived) > 0)[..., None] & on_grid  # (B, V, T)
     is_dynamic = (jnp.asarray(dynamic) > 0)[..., None]
-    rows = lambda x: jnp.stack([jnp.sum(x & is_dynamic, axis=(0, 1)), jnp.sum(x & ~is_dynamic, axis=(0, 1))]).astype(jnp.float32)
-    return RetentionCounts(counts.retained + rows(counted & hit), counts.total + rows(counted))
+    rows = lambda x: jnp.stack([jnp.sum(x & is_dynamic, axis=1), jnp.sum(x & ~is_dynamic, axis=1)], axis=1).astype(jnp.float32)
+    return RetentionCounts(rows(counted & hit), rows(counted))
+
+
+def update_retention(counts: RetentionCounts, probabilities, boxes, present, perceived, dynamic, *, grid: GridSpec,
+                     threshold: float = RETENTION_THRESHOLD) -> RetentionCounts:
+    """Add a batch.
+
+    Args:
+      probabilities: ``(B, T, H, W[, 1])`` predicted vehicle occupancy on ``grid``.
+      boxes: ``(B, V, T, >=5)`` vehicle boxes (grid frame) at the same T steps; present
+        ``(B, V, T)``; perceived, dynamic ``(B, V)`` (0/1; padding slots are not perceived).
+      grid: the grid of ``probabilities`` (`SequenceDataset.network_grid`).
+    """
+    per_sample = sample_retention(probabilities, boxes, present, perceived, dynamic, grid=grid, threshold=threshold)
+    return RetentionCounts(counts.retained + per_sample.retained.sum(0), counts.total + per_sample.total.sum(0))
 
 
 def retention(counts: RetentionCounts) -> np.ndarray:
     """``(2, T)`` retained fraction, rows [dynamic, static]; NaN where no vehicle was counted."""
     retained, total = np.asarray(counts.retained), np.asarray(counts.total)
     return np.where(total > 0, retained / np.maximum(total, 1.0), np.nan)
+
+
+def bootstrap_interval(per_sequence, statistic, *, num_resamples: int = 1000, level: float = 0.95, seed: int = 0):
+    """``(low, high)``: the central ``level`` interval of ``statistic`` over sequence sets drawn
+    with replacement.
+
+    per_sequence: a pytree of per-sequence counts, each leaf with a leading ``(N,)`` axis (e.g.
+      `sample_counts` stacked over a split); the pooled counts of a resample are its weighted sum.
+    statistic: counts with a leading ``(R,)`` axis -> ``(R,)`` values (NaN ignored).
+    """
+    leaves = jax.tree_util.tree_leaves(per_sequence)
+    n = leaves[0].shape[0]
+    rng = np.random.default_rng(seed)
+    weights = np.stack([np.bincount(rng.integers(0, n, n), minlength=n) for _ in range(num_resamples)]).astype(np.float64)
+    resampled = jax.tree_util.tree_map(lambda a: np.tensordot(weights, np.asarray(a, np.float64), axes=1), per_sequence)
+    values = np.asarray(statistic(resampled), np.float64)
+    tail = 100.0 * (1.0 - level) / 2.0
+    if not np.any(np.isfinite(values)):
+        return float("nan"), float("nan")
+    low, high = np.nanpercentile(values, [tail, 100.0 - tail])
+    return float(low), float(high)

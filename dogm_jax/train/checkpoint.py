@@ -21,6 +21,7 @@ unverified.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pathlib
 
@@ -30,6 +31,10 @@ from orbax.checkpoint import checkpoint_managers as policies
 
 from dogm_jax.data.schema import file_sha256
 from dogm_jax.errors import DogmError
+
+# Saves between epochs carry no metrics by design (the policy ranks only the epoch ends); orbax
+# warns about each of them.
+logging.getLogger("absl").addFilter(lambda record: not str(record.msg).startswith("Requested `tracked_metric`"))
 
 
 class CheckpointError(DogmError):
