@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from dogm_jax.config import ExperimentConfig, TrainConfig, resume_key, write_config_json
 from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.errors import ConfigError
 from dogm_jax.eval.evaluate import run_evaluation
 from dogm_jax.models import family_of
 from dogm_jax.models.losses import LossConfig
@@ -94,7 +95,7 @@ def restore_trained(config: ExperimentConfig, workdir, which: str = "best"):
     finally:
         checkpointer.close()
     if resume_key(record["config"]) != config.resume_key():
-        raise ValueError(f"{workdir} holds checkpoints of another config")
+        raise ConfigError(f"{workdir} holds checkpoints of another config; pass the config they were trained with")
     return graphdef, state, record
 
 
@@ -149,7 +150,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
         split.check_all()
     steps_per_epoch = len(train_set) // t.batch_size
     if steps_per_epoch == 0:
-        raise ValueError(f"the train split has {len(train_set)} sequences, fewer than batch_size {t.batch_size}")
+        raise ConfigError(f"the train split has {len(train_set)} sequences, fewer than batch_size {t.batch_size}")
     tx = make_tx(t, steps_per_epoch)
     graphdef, state = steps.create_state(config.model, tx, t.seed)
     checkpointer = Checkpointer(workdir, keep_latest=t.keep_checkpoints, log=log)
@@ -157,14 +158,14 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     if checkpointer.latest_step() is not None:
         state, saved = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state))
         if resume_key(saved["config"]) != config.resume_key():
-            raise ValueError(f"{workdir} holds checkpoints of another config; use a new work directory")
+            raise ConfigError(f"{workdir} holds checkpoints of another config; use a new work directory")
         record = saved
         log(f"resumed from step {int(state.step)} (epoch {record['epoch']}, batch {record['batch']})")
 
     devices = jax.device_count()
     if devices > 1:
         if t.batch_size % devices:
-            raise ValueError(f"batch_size {t.batch_size} must be divisible by the {devices} devices")
+            raise ConfigError(f"batch_size {t.batch_size} must be divisible by the {devices} devices")
         mesh = steps.data_mesh()
         step_fn = steps.sharded_train_step(graphdef, tx, config.model, mesh, _loss_config(t))
         state = steps.replicate(state, mesh)
