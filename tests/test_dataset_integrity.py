@@ -84,8 +84,10 @@ def test_a_shard_of_the_wrong_dtype_or_another_build_is_refused(tiny_dataset, tm
         sha256=file_sha256(path), bytes=path.stat().st_size))
     with pytest.raises(DatasetError, match=r"dogm.npy holds float32 .* the schema says uint8"):
         SequenceDataset(root, "train")[0]
+    # A shard whose own record names another config (a manifest rewritten over a mixed build).
     root2 = copy_of(tiny_dataset[0], tmp_path / "b")
-    edit_manifest(root2, lambda m: m["splits"]["val"]["shards"][0].update(config_sha256="0" * 64))
+    meta_path = root2 / "val" / "shard-00000" / "meta.json"
+    meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), "config_sha256": "0" * 64}))
     with pytest.raises(DatasetError, match="built with another config than the manifest's"):
         SequenceDataset(root2, "val")[0]
 

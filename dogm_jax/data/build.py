@@ -611,7 +611,7 @@ def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_sha
             else:
                 progress(f"[{split}] shard {shard_index} already complete: {meta['count']} sequences")
             total.add(WindowStats(**meta["stats"]))
-            shards.append({"name": directory.name, "count": meta["count"], "files": meta["files"], "config_sha256": digest})
+            shards.append({"name": directory.name, "count": meta["count"], "files": meta["files"]})
         manifest["splits"][split] = {"scenes": names, "sequences": total.sequences, "shards": shards,
                                      "stats": dataclasses.asdict(total), "summary": total.summary()}
     _write_json_atomically(manifest_path, manifest)

@@ -27,7 +27,6 @@ from dogm_jax.data.schema import (
     FIELDS,
     SCHEMA_VERSION,
     SEMANTIC_SOURCES,
-    SHARD_NAME,
     SPLIT_NAME,
     TARGETS,
     DatasetError,
@@ -62,7 +61,7 @@ class SequenceDataset:
         self.shards = self.manifest["splits"][split]["shards"]
         self._offsets = np.cumsum([0] + [s["count"] for s in self.shards])
         self._open: dict[int, dict[str, np.ndarray]] = {}
-        self._window_lists: dict[int, list] = {}
+        self._metas: dict[int, dict] = {}  # each shard's meta.json, read once
         self._lock = threading.Lock()
 
     def _check_manifest(self, path, manifest, split: str) -> dict:
@@ -79,9 +78,9 @@ class SequenceDataset:
             raise DatasetError(f"{self.root} has no split {split!r}; it has {sorted(manifest['splits'])}")
         try:
             config, info = manifest["config"], manifest["splits"][split]
-            shards, grid = info["shards"], manifest["network_grid"]
-            self._shapes = field_shapes(GridSpec(**grid).rows, GridSpec(**grid).cols, config["input_frames"],
-                                        config["num_targets"], config["max_vehicles"])
+            shards, grid = info["shards"], GridSpec(**manifest["network_grid"])
+            self._shapes = field_shapes(grid.rows, grid.cols, config["input_frames"], config["num_targets"],
+                                        config["max_vehicles"])
             self._config_sha256 = config_sha256(config)
             expected_count = int(info["sequences"])
         except (KeyError, TypeError, ValueError) as error:
@@ -89,7 +88,7 @@ class SequenceDataset:
         if not SPLIT_NAME.fullmatch(split):
             raise DatasetError(f"{path}: split name {split!r} is not a plain name; {hint}")
         names = [s.get("name") for s in shards]
-        if names != [f"shard-{i:05d}" for i in range(len(shards))] or not all(SHARD_NAME.fullmatch(n) for n in names):
+        if names != [f"shard-{i:05d}" for i in range(len(shards))]:
             raise DatasetError(f"{path}: split {split!r} lists shards {names}, expected shard-00000 ... "
                                f"shard-{len(shards) - 1:05d} in order (a shard left out drops its data); {hint}")
         if sum(int(s["count"]) for s in shards) != expected_count:
@@ -149,7 +148,9 @@ class SequenceDataset:
             if arrays[field].dtype != np.dtype(FIELDS[field][0]) or arrays[field].shape != wanted:
                 raise DatasetError(f"{path} holds {arrays[field].dtype} {arrays[field].shape}, the schema says "
                                    f"{FIELDS[field][0]} {wanted}; {_rebuild_hint(self.root)}")
-        recorded = shard.get("config_sha256")
+        # The shard's own record of the config that made it: a manifest rewritten over shards of
+        # another build does not hide them.
+        recorded = self._meta(index).get("config_sha256")
         if recorded != self._config_sha256:
             raise DatasetError(f"{directory} was built with another config than the manifest's (config digest "
                                f"{recorded} vs {self._config_sha256}): the dataset mixes builds; {_rebuild_hint(self.root)}")
@@ -172,19 +173,22 @@ class SequenceDataset:
     def window(self, index: int) -> tuple[str, int]:
         """``(scene name, first input frame)`` of sequence ``index`` (from its shard's meta.json)."""
         shard, position = self._locate(index)
-        name, first = self._windows(shard)[position]
+        with self._lock:
+            name, first = self._meta(shard)["windows"][position]
         return str(name), int(first)
 
-    def _windows(self, shard: int) -> list:
-        with self._lock:
-            if shard not in self._window_lists:
-                path = self.root / self.split / self.shards[shard]["name"] / "meta.json"
-                try:
-                    self._window_lists[shard] = json.loads(path.read_text())["windows"]
-                except (OSError, ValueError, KeyError) as error:
-                    raise DatasetError(f"{path} is missing or has no window list ({error}); "
-                                       f"{_rebuild_hint(self.root)}") from None
-            return self._window_lists[shard]
+    def _meta(self, shard: int) -> dict:
+        """The shard's meta.json (window list, config digest); the caller holds ``self._lock``."""
+        if shard not in self._metas:
+            path = self.root / self.split / self.shards[shard]["name"] / "meta.json"
+            try:
+                meta = json.loads(path.read_text())
+                meta["windows"]
+            except (OSError, ValueError, KeyError, TypeError) as error:
+                raise DatasetError(f"{path} is missing or has no window list ({error}); "
+                                   f"{_rebuild_hint(self.root)}") from None
+            self._metas[shard] = meta
+        return self._metas[shard]
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         return decode(self.raw(index))

@@ -32,9 +32,9 @@ FIELDS = {
     "vehicle_perceived": ("uint8", "0/1"),
     "vehicle_dynamic": ("uint8", "0/1 moving at the present frame"),
 }
-# Names a manifest may use for splits and shards (nothing that reaches outside the dataset folder).
+# Split names a manifest may use (nothing that reaches outside the dataset folder); shard names
+# must be shard-00000, shard-00001, ... in order.
 SPLIT_NAME = re.compile(r"[A-Za-z0-9_-]+")
-SHARD_NAME = re.compile(r"shard-\d{5}")
 SEMANTIC_SOURCES = ("annotations", "detector")  # index 0 / 1 of the stored ``semantics`` field
 TARGETS = ("perceived", "all")  # the ``target_perceived`` / ``target_all`` fields
 
