@@ -151,7 +151,12 @@ def load_config_file(path):
 
 def load_experiment(path, overrides=()) -> ExperimentConfig:
     """``get_config()`` of a config file with the ``--set`` style ``overrides`` applied."""
-    config = load_config_file(path).get_config()
+    return experiment_of(load_config_file(path), path, overrides)
+
+
+def experiment_of(module, path, overrides=()) -> ExperimentConfig:
+    """``get_config()`` of a loaded config file (`load_config_file`) with ``overrides`` applied."""
+    config = module.get_config()
     if not isinstance(config, ExperimentConfig):
         raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, expected a dogm_jax.config.ExperimentConfig")
     return apply_overrides(config, overrides)

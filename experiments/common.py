@@ -22,7 +22,7 @@ import time
 
 import jax
 
-from dogm_jax.config import ExperimentConfig, apply_overrides, load_config_file, load_experiment, resume_key, write_config_json
+from dogm_jax.config import ExperimentConfig, apply_overrides, experiment_of, load_config_file, resume_key, write_config_json
 from dogm_jax.data.build import build_dataset
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.errors import ConfigError, DogmError
@@ -111,7 +111,7 @@ def load_setup(config_path: str, out: str | None = None, train_seconds: float | 
     module = load_config_file(config_path)
     if not hasattr(module, "ogm_model"):
         raise ConfigError(f"{config_path} defines no ogm_model(kind) (the OGM baselines' size)")
-    base = load_experiment(config_path, overrides)
+    base = experiment_of(module, config_path, overrides)
     if train_seconds is not None:
         if train_seconds <= 0:
             raise ConfigError(f"--train-seconds must be > 0, got {train_seconds}")

@@ -59,6 +59,7 @@ class Checkpointer:
             # BestN keeps the last n of the sorted order: sort descending for "min".
             policies.BestN(get_metric_fn=metric, reverse=best_mode == "min", n=1, keep_checkpoints_without_metrics=False),
         ])
+        # best_fn: orbax stores a save's metrics only when it tracks a best (the ranking is ours, `_candidates`).
         options = ocp.CheckpointManagerOptions(create=True, preservation_policy=keep, best_fn=metric, best_mode=best_mode)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
 
@@ -118,10 +119,6 @@ class Checkpointer:
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
-
-    def best_step(self) -> int | None:
-        """The step with the best metric (None while no save carried metrics)."""
-        return self.manager.best_step()
 
     def _candidates(self, which: str) -> list[int]:
         newest_first = sorted(self.manager.all_steps(), reverse=True)

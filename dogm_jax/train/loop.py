@@ -82,15 +82,14 @@ def make_tx(t: TrainConfig, steps_per_epoch: int):
 
 def restore_trained(config: ExperimentConfig, workdir, which: str = "best"):
     """``(graphdef, state, record)`` of a training run's ``best`` (by validation loss) or
-    ``latest`` checkpoint; ``best`` falls back to ``latest`` if no epoch finished. Needs no
+    ``latest`` checkpoint (the checkpointer falls back to the newest valid one where no epoch
+    finished or the best is damaged). Needs no
     dataset: the optimizer state's structure does not depend on the schedule's length (the
     record keeps ``steps_per_epoch`` for a run that continues training)."""
     t = config.train
     graphdef, state = steps.create_state(config.model, make_tx(t, steps_per_epoch=1), t.seed)
     checkpointer = Checkpointer(workdir)
     try:
-        if which == "best" and checkpointer.best_step() is None:
-            which = "latest"
         state, record = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state), which)
     finally:
         checkpointer.close()
@@ -175,10 +174,10 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
         place = lambda b: b
     eval_fn = make_eval_fn(graphdef, config.model, _loss_config(t))
     keys = family_of(config.model).batch_keys
-    metrics_log = MetricsLog(workdir, int(state.step), log)
+    step = int(state.step)  # tracked on the host from here: reading state.step would wait for the device
+    metrics_log = MetricsLog(workdir, step, log)
     start_time = time.perf_counter()
     status, val = "finished", None
-    step = int(state.step)  # tracked on the host: reading state.step would wait for the device
     first_bad_step = jnp.asarray(-1)  # on the device: the first step whose loss was not finite
 
     def check_finite(epoch):
