@@ -87,11 +87,12 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
                                  target=target):
         out = predict(batch)
         vehicles = out["vehicles"]
-        counts = metrics.update_counts(counts, vehicles, batch["y"][:, 1:])
-        samples = metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
-                                           batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
-        kept = metrics.RetentionCounts(kept.retained + samples.retained.sum(0), kept.total + samples.total.sum(0))
-        per_sequence.append(jax.device_get((metrics.sample_counts(vehicles, batch["y"][:, 1:]), samples)))
+        # Per-sequence counts (for the intervals); the pooled ones are their sums.
+        occupancy = metrics.sample_counts(vehicles, batch["y"][:, 1:])
+        vehicle_counts = metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
+                                                  batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
+        counts, kept = metrics.accumulate(counts, occupancy), metrics.accumulate(kept, vehicle_counts)
+        per_sequence.append(jax.device_get((occupancy, vehicle_counts)))
         n = len(batch["index"])
         for name, value in out.items():
             if name != "vehicles":

@@ -101,6 +101,12 @@ def sample_counts(probabilities, targets) -> OccupancyCounts:
     return jax.vmap(lambda p, y: update_counts(empty_counts(num_steps), p[None], y[None]))(probabilities, targets)
 
 
+def accumulate(counts, per_sample):
+    """``counts`` plus the sum over the leading ``(B,)`` axis of ``per_sample`` (both
+    `OccupancyCounts` or both `RetentionCounts`)."""
+    return type(counts)(*(total + part.sum(0) for total, part in zip(counts, per_sample)))
+
+
 def soft_iou(counts: OccupancyCounts) -> np.ndarray:
     """``(T,)`` pooled soft-IoU."""
     inter, union = np.asarray(counts.soft_intersection), np.asarray(counts.soft_union)
@@ -182,8 +188,7 @@ def update_retention(counts: RetentionCounts, probabilities, boxes, present, per
         ``(B, V, T)``; perceived, dynamic ``(B, V)`` (0/1; padding slots are not perceived).
       grid: the grid of ``probabilities`` (`SequenceDataset.network_grid`).
     """
-    per_sample = sample_retention(probabilities, boxes, present, perceived, dynamic, grid=grid, threshold=threshold)
-    return RetentionCounts(counts.retained + per_sample.retained.sum(0), counts.total + per_sample.total.sum(0))
+    return accumulate(counts, sample_retention(probabilities, boxes, present, perceived, dynamic, grid=grid, threshold=threshold))
 
 
 def retention(counts: RetentionCounts) -> np.ndarray:
