@@ -16,6 +16,8 @@ from typing import Callable
 import chex
 import numpy as np
 
+from dogm_jax.errors import ConfigError
+
 
 def check_shape(where: str, name: str, array, expected: tuple, hint: str = ""):
     """Raise `ValueError` (via chex) unless ``array``'s shape matches ``expected``.
@@ -127,16 +129,13 @@ def instance_of(cls) -> Rule:
 FIELD_RULES: dict[type, dict[str, Rule]] = {}  # config class -> its rules (filled as configs are built)
 
 
-def check_fields(config, rules: dict[str, Rule], error=None, skip_unless_concrete: tuple[str, ...] = ()):
-    """Check every field of the dataclass ``config`` against its rule; raise ``error`` (default
-    `ConfigError`) naming the first field that breaks it.
+def check_fields(config, rules: dict[str, Rule], skip_unless_concrete: tuple[str, ...] = ()):
+    """Check every field of the dataclass ``config`` against its rule; raise `ConfigError`
+    naming the first field that breaks it.
 
     skip_unless_concrete: fields that may hold traced values (a pytree's data fields inside
       `jit`): they are checked only when they hold a plain Python / NumPy value.
     """
-    from dogm_jax.errors import ConfigError
-
-    error = error or ConfigError
     name = type(config).__name__
     fields = [f.name for f in dataclasses.fields(config)]
     if set(fields) != set(rules):
@@ -147,4 +146,4 @@ def check_fields(config, rules: dict[str, Rule], error=None, skip_unless_concret
         if field in skip_unless_concrete and not isinstance(value, (numbers.Number, str, np.generic, tuple, type(None))):
             continue
         if not rules[field].accepts(value):
-            raise error(f"{name}.{field} must be {rules[field].describe}, got {value!r}")
+            raise ConfigError(f"{name}.{field} must be {rules[field].describe}, got {value!r}")

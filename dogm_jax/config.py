@@ -173,14 +173,11 @@ def apply_overrides(config, overrides):
         path, sep, text = override.partition("=")
         if not sep or not path.strip():
             raise ConfigError(f"--set {override!r}: expected FIELD=VALUE, e.g. train.learning_rate=1e-3")
-        names = path.strip().split(".")
+        head, *rest = path.strip().split(".")
         try:
-            if len(names) == 1:
-                changes[names[0]] = _replace_path(config, names, text.strip(), rebuild=False)
-            else:
-                _field_names(config, names[0])
-                current = changes.get(names[0], getattr(config, names[0]))
-                changes[names[0]] = _replace_path(current, names[1:], text.strip())
+            _field_names(config, head)
+            current = changes.get(head, getattr(config, head))
+            changes[head] = _replace_path(current, rest, text.strip()) if rest else _parse_field(config, head, text.strip())
         except (ValueError, TypeError) as error:  # ConfigError, or a dataclass's own validation
             raise ConfigError(f"--set {override}: {error}") from None
     if not changes:
@@ -199,19 +196,21 @@ def _field_names(node, name: str):
         raise ConfigError(f"{type(node).__name__} has no field {name!r}; it has {', '.join(fields)}")
 
 
-def _replace_path(node, names: list[str], text: str, rebuild: bool = True):
-    """``node`` with the field at ``names`` set from ``text`` (``rebuild=False``: just the value)."""
-    name = names[0]
+def _replace_path(node, names: list[str], text: str):
+    """``node`` (a dataclass) rebuilt with the field at the dotted path ``names`` set from ``text``."""
+    name, *rest = names
     _field_names(node, name)
+    value = _replace_path(getattr(node, name), rest, text) if rest else _parse_field(node, name, text)
+    return dataclasses.replace(node, **{name: value})
+
+
+def _parse_field(node, name: str, text: str):
+    """The value ``text`` gives field ``name`` of ``node`` (a leaf: groups of settings are refused)."""
     current = getattr(node, name)
-    if len(names) > 1:
-        value = _replace_path(current, names[1:], text)
-    elif dataclasses.is_dataclass(current):
+    if dataclasses.is_dataclass(current):
         sub = ", ".join(f.name for f in dataclasses.fields(current))
         raise ConfigError(f"{name} is a group of settings ({type(current).__name__}); set one of its fields: {sub}")
-    else:
-        value = parse_value(text, current, _annotation(type(node), name))
-    return dataclasses.replace(node, **{name: value}) if rebuild else value
+    return parse_value(text, current, _annotation(type(node), name))
 
 
 def _annotation(cls, name: str) -> str:

@@ -57,7 +57,16 @@ from dogm_jax.data.frames import (
     world_to_frame,
 )
 from dogm_jax.data.nuscenes import NuScenesConfig, NuScenesSource, split_scene_names
-from dogm_jax.data.schema import FIELDS, SCHEMA_VERSION, DatasetError, config_differences, config_sha256, field_shapes, file_sha256
+from dogm_jax.data.schema import (
+    FIELDS,
+    SCHEMA_VERSION,
+    DatasetError,
+    config_differences,
+    config_sha256,
+    field_shapes,
+    file_sha256,
+    write_json_atomically,
+)
 from dogm_jax.data.semantics import DetectorConfig
 from dogm_jax.errors import ConfigError
 from dogm_jax.filter import FilterParams, FilterState, init, run
@@ -505,15 +514,12 @@ class _BuildLock:
         self._file.close()
 
 
-def _write_json_atomically(path: pathlib.Path, data: dict):
-    tmp = path.parent / f".tmp-{path.stem}-{os.getpid()}.json"
+def _write_manifest(path: pathlib.Path, manifest: dict):
     try:
-        tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+        write_json_atomically(path, manifest, indent=1, sort_keys=True)
     except OSError as error:
-        tmp.unlink(missing_ok=True)
         raise DatasetError(f"writing {path} failed ({error.strerror or error}); free some space and rerun "
                            "(complete shards are kept)") from None
-    os.replace(tmp, path)
 
 
 def _mismatch(what: str, recorded: dict | None, config_json: dict) -> str:
@@ -614,5 +620,5 @@ def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_sha
             shards.append({"name": directory.name, "count": meta["count"], "files": meta["files"]})
         manifest["splits"][split] = {"scenes": names, "sequences": total.sequences, "shards": shards,
                                      "stats": dataclasses.asdict(total), "summary": total.summary()}
-    _write_json_atomically(manifest_path, manifest)
+    _write_manifest(manifest_path, manifest)
     return manifest

@@ -52,6 +52,7 @@ import numpy as np
 
 from dogm_jax import geometry
 from dogm_jax.checks import check_fields, text
+from dogm_jax.data.schema import write_json_atomically
 from dogm_jax.errors import DogmError
 from dogm_jax.scene import Annotations, Frame, Objects, Scene, VectorMap
 
@@ -387,9 +388,7 @@ def cached_index(dataroot, version, cache_dir=None) -> dict[str, SceneRecord]:
             pass  # damaged or foreign: rebuilt and rewritten below
     index = build_index(load_tables(dataroot, version))
     directory.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(_index_to_json(index)))
-    os.replace(tmp, path)
+    write_json_atomically(path, _index_to_json(index))
     return index
 
 

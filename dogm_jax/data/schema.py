@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import pathlib
 import re
 
@@ -46,6 +47,20 @@ def file_sha256(path: pathlib.Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def write_json_atomically(path: pathlib.Path, data, **dumps_options):
+    """Write ``data`` as JSON to ``path`` through a temporary file in the same folder and a rename,
+    so a reader never sees a half-written file; on failure the temporary file is removed and the
+    `OSError` re-raised."""
+    path = pathlib.Path(path)
+    tmp = path.parent / f".tmp-{path.name}-{os.getpid()}"
+    try:
+        tmp.write_text(json.dumps(data, **dumps_options))
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
 
 
 class DatasetError(DogmError):

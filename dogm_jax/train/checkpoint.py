@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import pathlib
 
 import jax
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as policies
 
-from dogm_jax.data.schema import file_sha256
+from dogm_jax.data.schema import file_sha256, write_json_atomically
 from dogm_jax.errors import DogmError
 
 # Saves between epochs carry no metrics by design (the policy ranks only the epoch ends); orbax
@@ -96,9 +95,7 @@ class Checkpointer:
             path = self.checksums / f"{step}.json"
             if not path.exists():
                 digests = {name: file_sha256(file) for name, file in self._files(step).items()}
-                tmp = path.with_suffix(f".tmp-{os.getpid()}")
-                tmp.write_text(json.dumps(digests, indent=1, sort_keys=True))
-                os.replace(tmp, path)
+                write_json_atomically(path, digests, indent=1, sort_keys=True)
 
     def damage(self, step: int) -> str | None:
         """Why checkpoint ``step`` is damaged (None if its files match their checksums, or if it has none)."""
