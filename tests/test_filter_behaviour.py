@@ -7,7 +7,11 @@ import pytest
 from conftest import box_world
 
 from dogm_jax import geometry
-from dogm_jax.filter import forecast, init, run, velocity_field
+from dogm_jax.eval.filter_check import check_scene
+from dogm_jax.filter import FilterParams, forecast, init, run, velocity_field
+from dogm_jax.grid import GridSpec
+from dogm_jax.sim import synthetic
+from dogm_jax.sim.lidar import LidarSpec
 
 FREE, STATIC, DYNAMIC, UNKNOWN = range(4)
 
@@ -65,7 +69,9 @@ def velocity_error(params, final, cells, truth):
     [
         # Driving away along the road: rear face perpendicular to the motion.
         ("away 5 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (5.0, 0.0), 0.6, 10),
-        ("away 8 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (8.0, 0.0), 0.6, 10),
+        # 0.56 measured with this 16-ring lidar (0.84 before issue 15): the inside of a receding
+        # car is born dynamic only once the free space behind it has shown the motion.
+        ("away 8 m/s", (8.0, -2.0, 0.0, 4.5, 1.9, 1.6), (8.0, 0.0), 0.5, 10),
         # Crossing 12 m ahead, long side to the sensor: the visible face slides along itself (the
         # aperture problem), so only its two ends tell the speed. After 1 s every speed that
         # keeps a particle on the 4.5 m face (about 3.5-12.5 m/s) is still nearly as likely;
@@ -124,3 +130,50 @@ def test_forecast_moves_the_dynamic_mass_at_its_velocity_and_keeps_static_mass(s
     assert np.sum(images[1, ..., 2][parked]) > 0.9 * np.sum(np.asarray(final.static)[parked])
     # Without measurements nothing is born: the dynamic mass does not grow.
     assert float(np.sum(images[1, ..., 1])) <= float(np.sum(final.dynamic)) * 1.01
+
+
+# The conditions that turned static objects dynamic (issue 15): a moving ego, an occluder whose
+# shadow sweeps a wall, a parked car, a pole and a roof first seen at close range; and vehicles
+# crossing, receding, approaching and turning while the ego drives. A 50 x 30 m grid at 0.2 m, a
+# 32-ring lidar with roofs on the cars, 2^16 particles (measured with seed 0, see the README).
+CHECK_GRID = GridSpec(-5.0, 45.0, -15.0, 15.0, 0.2)
+CHECK_LIDAR = LidarSpec(num_rings=32, num_azimuth=1084, max_range_m=60.0)
+
+
+@pytest.fixture(scope="module")
+def check_params():
+    return FilterParams(grid=CHECK_GRID, num_particles=2**16, num_birth_particles=2**13, num_azimuth_bins=720, max_range_m=60.0)
+
+
+@pytest.mark.parametrize("ego_speed", [5.0, 10.0])
+def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params, ego_speed):
+    result = check_scene(check_params, synthetic.approach_scene(ego_speed, 3.0), lidar=CHECK_LIDAR, seed=0)
+    counted = result.static_cells >= 20
+    worst = float(np.nanmax(result.static_dynamic_share[counted]))
+    parked = float(np.nanmin(result.parked_static_share_1s))
+    print(f"ego {ego_speed} m/s: static-object cells with D > 0.5, worst frame {worst:.3f}; parked car cells observed "
+          f">= 1 s static-dominant {parked:.2f}; free-dominant cells measured occupied {result.free_inside_measured.max():.0f}")
+    assert worst < 0.02  # 0.002 / 0.014 measured (0.043 / 0.026 before the vacancy check and motion evidence)
+    assert parked >= 0.95
+    assert result.free_inside_measured.max() == 0
+
+
+@pytest.mark.parametrize(
+    "name, scene, min_dynamic_1s, max_error_2s",
+    [
+        ("away 12 m/s, ego 5 m/s", synthetic.vehicle_scene("away", 12.0, 5.0), 0.9, 0.5),
+        ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.8),
+        ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.85, 1.8),
+        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.6, 2.0),
+    ],
+)
+def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s):
+    result = check_scene(check_params, scene, lidar=CHECK_LIDAR, seed=0)
+    counted = result.static_cells >= 20
+    print(f"{name}: dynamic-dominant after 1 s {result.moving_dynamic_share[10]:.2f}; speed after 1/2/3 s "
+          f"{result.speed[[10, 20, 30]].round(2)} (truth {result.true_speed[20]:.1f}); error after 2 s: mean "
+          f"{result.mean_velocity_error[20]:.2f}, per cell {result.cell_velocity_error[20]:.2f} m/s; spread {result.velocity_spread[20]:.2f} m/s; "
+          f"parked car cells with D > 0.5 {np.nanmax(result.static_dynamic_share[counted]):.3f}")
+    assert result.moving_dynamic_share[10] >= min_dynamic_1s
+    assert result.mean_velocity_error[20] < max_error_2s
+    assert np.nanmax(result.static_dynamic_share[counted]) < 0.01

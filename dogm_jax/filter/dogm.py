@@ -9,8 +9,12 @@ One step (`step`) is: inverse sensor model -> predict -> update -> birth -> resa
 Predict (dt seconds): every mass keeps a fraction ``keep = exp(-dt / tau)``, the rest ages into U.
 F and S stay in their cells; particles move at constant velocity with process noise and carry the
 dynamic mass into the cells they reach (``D_p = segment_sum(weights)``, capped at 1); incoming
-dynamic mass displaces F and S proportionally, and the net dynamic mass that leaves a cell
-becomes free (a moving object leaves free space behind it).
+dynamic mass displaces F and S proportionally. The net dynamic mass that clearly leaves a cell
+(more than ``vacancy_threshold`` of it) becomes *vacated* unknown mass, which the measurement
+resolves: free where the scan sees free space, static where it still sees occupancy (the mass
+had not moved). Particles that leave a cell the scan still measures occupied are penalised
+(``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
+drives up, moves like an object to the particles but leaves occupancy behind.
 Particles that leave the grid, or become non-finite, die (weight 0) and are counted.
 
 Update with the measurement masses ``(m_O, m_F, m_U = 1 - m_O - m_F)`` (Dempster's rule, the
@@ -18,22 +22,36 @@ conflict ``K = (S_p + D_p) m_F`` normalised away), except that occupancy seen wh
 had none is *born* instead of discarded:
 
     F+ = [F_p (1 - m_O) + U_p m_F] / (1 - K)
-    S+ = [S_p (1 - m_F) + ((1 - beta) U_p + (1 - gamma) F_p) m_O] / (1 - K)
-    D+ = [D_p (1 - m_F) + (beta U_p + gamma F_p) m_O] / (1 - K)
+    S+ = [S_p (1 - m_F) + ((1 - beta) U'_p + V_p + (1 - gamma) F_p) m_O] / (1 - K)
+    D+ = [D_p (1 - m_F) + (beta U'_p + gamma F_p) m_O] / (1 - K)
     U+ = [U_p m_U] / (1 - K)
 
-with ``beta = (D_p + beta_0 kappa) / (S_p + D_p + kappa)``: occupancy re-observed out of unknown
-mass follows the cell's own static:dynamic ratio, and where the cell holds no occupied mass the
-prior ``beta_0 = unknown_birth_dynamic_fraction`` (new occupancy is mostly static), and ``gamma = appearance_dynamic_fraction`` (occupancy appearing in predicted free space
-is what a moving object does). The four still sum to 1. The new dynamic mass (the last term of D+) is explained by the
-persistent particles in proportion ``rho = D_p / (D_p + p_B (1 - D_p))`` (``p_B =
-birth_probability``): they are scaled up by it, as in the particle DOGM of Nuss et al., and only
-the share ``1 - rho`` is born. Persistent particles are thus reweighted by
-``(1 - m_F) / (1 - K) + rho new / D_p`` of their cell; the newborn mass is given to N_b particles,
-placed in cells by systematic sampling proportional to it (uniform inside the cell, velocities
-from a Gaussian prior clipped at ``max_speed_mps``). Birth mass in cells that drew no newborn
-particle (too small to sample) goes to S and is counted. Finally the N + N_b particles are
-resampled systematically back to N equal-weight particles.
+with ``V_p`` the vacated and ``U'_p = U_p - V_p`` the other unknown mass, ``gamma =
+appearance_dynamic_fraction`` (occupancy appearing in predicted free space is what a moving object
+does) and ``beta = beta_0 + (gamma - beta_0) M``: occupancy out of unknown space is born mostly
+static (``beta_0 = unknown_birth_dynamic_fraction``) unless there is *motion evidence* M near the
+cell: conflict between prediction and measurement (``S_p m_F + F_p m_O``, an object left or
+arrived) within ``motion_radius_m``, lately (`motion_evidence`). The inside of a receding car,
+seen as its rear face moves on, is born dynamic that way; a static object never produces such
+conflict, whatever the ego does, so its newly seen parts are born static. The four still sum to 1.
+The new dynamic mass (the last term of D+) is explained by the persistent particles in proportion
+``rho = D_p / (D_p + p_B (1 - D_p))`` (``p_B = birth_probability``): they are scaled up by it, as
+in the particle DOGM of Nuss et al., and only the share ``1 - rho`` is born. Persistent particles
+are thus reweighted by ``(1 - m_F) / (1 - K) + rho new / D_p`` of their cell; the newborn mass is
+given to N_b particles, placed in cells by systematic sampling proportional to it (uniform inside
+the cell; velocities from a Gaussian prior clipped at ``max_speed_mps``, except every other one,
+which is born near the mean velocity of the dynamic mass around its cell). Birth mass in cells
+that drew no newborn particle (too small to sample) goes to S and is counted. Finally the N + N_b
+particles are resampled systematically back to N equal-weight particles.
+
+Where the choices come from: the four states, static mass without particles and birth out of
+unknown space follow CMCDOT (Rummelhard et al. 2015); the persistent/newborn split with p_B, the
+Dempster-Shafer combination and the multiplicative particle reweighting follow Nuss et al. (2018),
+who classify static/dynamic afterwards from the particles' velocities instead; that velocity
+test cannot tell a shadow edge from a car (both move consistently), so the split here is decided
+by conflict with observed free space, as in the evidential grids of Steyer et al. (2018), where
+only cells seen free before count as evidence of motion. The vacancy check and the motion
+neighbourhood are this implementation's own.
 
 Everything is static-shaped: `jit`, `vmap` (batches of sequences) and `lax.scan` (time, in `run`)
 apply without retracing. Randomness is explicit: `draw_step_noise` draws every random number a
@@ -74,6 +92,7 @@ class FilterState(NamedTuple):
     dynamic: jax.Array
     unknown: jax.Array
     particles: Particles
+    motion: jax.Array  # (H, W) recent motion evidence nearby, in [0, 1] (see `motion_evidence`)
 
 
 class StepNoise(NamedTuple):
@@ -106,6 +125,7 @@ class Prediction(NamedTuple):
     static: jax.Array
     dynamic: jax.Array
     unknown: jax.Array
+    vacated: jax.Array  # (H, W) the part of unknown that is dynamic mass which left the cell
     particles: Particles  # moved; weights aged, not yet capped
     cell: jax.Array  # (N,) int32 flat cell of each particle (0 for dead ones)
     cap: jax.Array  # (H, W) factor bringing the particle weights of a cell to the capped D
@@ -129,7 +149,7 @@ def init(params: FilterParams) -> FilterState:
     shape = params.grid.shape
     zeros = jnp.zeros(shape, jnp.float32)
     p = jnp.zeros((params.num_particles,), jnp.float32)
-    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p))
+    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p), zeros)
 
 
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
@@ -159,11 +179,16 @@ def sanitize_dt(dt):
     return jnp.where(ok, dt, 0.0), (~ok).astype(jnp.int32)
 
 
-def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams) -> Prediction:
-    """Age the masses and move the dynamic mass with its particles (see the module docstring)."""
+def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occupied_evidence=None) -> Prediction:
+    """Age the masses and move the dynamic mass with its particles (see the module docstring).
+
+    ``occupied_evidence`` ``(H, W)``: the scan's occupied mass, for the vacancy check (None: no
+    check, as in a forecast without measurements).
+    """
     grid = params.grid
     keep = jnp.exp(-dt / params.ageing_time_constant_s)
     p = state.particles
+    source_cell, _ = grid.flat_index(jnp.stack([p.x, p.y], -1))
     sig_v = params.velocity_noise_mps_per_sqrt_s * jnp.sqrt(dt)
     sig_p = params.position_noise_m_per_sqrt_s * jnp.sqrt(dt)
     vx = p.vx + sig_v * noise.velocity[:, 0]
@@ -180,22 +205,34 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams) -> P
     cell, inside = grid.flat_index(jnp.stack([jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)], -1))
     alive = live & finite & inside
     zero = jnp.float32(0.0)
+    cell = jnp.where(alive, cell, 0)
+    weight = jnp.where(alive, p.weight * keep, zero)
+    previous_dynamic = keep * state.dynamic
+    if occupied_evidence is not None:
+        # Vacancy check: dynamic mass that leaves a cell (net of what moves in) while the scan
+        # still measures that cell occupied did not really leave: a static object's edge swept by
+        # a shadow or revealed by the ego's motion looks like motion to the particles. Those
+        # particles lose the share of their weight that the contradiction accounts for, and the
+        # mass stays in its cell (as vacated mass, re-observed as static in `update`). Only a
+        # clear vacancy counts (more than ``vacancy_threshold`` of the cell's mass gone): the
+        # cells inside a moving car exchange particles, and their sampling noise is no evidence.
+        arrived = jnp.minimum(jax.ops.segment_sum(weight, cell, grid.num_cells).reshape(grid.shape), 1.0)
+        contradiction = params.vacancy_check * occupied_evidence * _clear_vacancy(previous_dynamic, arrived, params)
+        weight = weight * (1.0 - contradiction.reshape(-1)[source_cell])
     moved = Particles(
         x=jnp.where(alive, x, zero),
         y=jnp.where(alive, y, zero),
         vx=jnp.where(alive, vx, zero),
         vy=jnp.where(alive, vy, zero),
-        weight=jnp.where(alive, p.weight * keep, zero),
+        weight=weight,
     )
-    cell = jnp.where(alive, cell, 0)
     dynamic_raw = jax.ops.segment_sum(moved.weight, cell, grid.num_cells).reshape(grid.shape)
     dynamic = jnp.minimum(dynamic_raw, 1.0)
     cap = jnp.where(dynamic_raw > 1.0, dynamic / jnp.maximum(dynamic_raw, _TINY), 1.0)
-    # Net dynamic mass that left a cell becomes free: a moving object leaves free space behind.
-    # (As unknown it would be re-observed as occupied and born mostly static, so the sliding
-    # side of a passing car would turn static.)
-    vacated = jnp.maximum(keep * state.dynamic - dynamic, 0.0)
-    free, static = keep * state.free + params.vacated_free_fraction * vacated, keep * state.static
+    # Net dynamic mass that left a cell becomes unknown, marked as vacated: the measurement
+    # decides what it was (free: the object moved on; occupied: it had not moved, so static).
+    vacated = jnp.maximum(previous_dynamic - dynamic, 0.0) * _clear_vacancy(previous_dynamic, dynamic, params)
+    free, static = keep * state.free, keep * state.static
     # Incoming dynamic mass displaces free and static mass proportionally.
     room = 1.0 - dynamic
     fs = free + static
@@ -207,6 +244,7 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams) -> P
         static=static,
         dynamic=dynamic,
         unknown=unknown,
+        vacated=jnp.minimum(vacated, unknown),
         particles=moved,
         cell=cell,
         cap=cap,
@@ -215,20 +253,53 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams) -> P
     )
 
 
-def update(pred: Prediction, evidence: Evidence, params: FilterParams) -> Posterior:
+def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
+    """``(H, W)`` in [0, 1]: has something moved near this cell lately?
+
+    Motion shows as conflict between prediction and measurement: occupancy measured where free
+    space was predicted (an object arrived) and free space measured where occupancy was
+    predicted (it left). Static objects do not produce it, whatever the ego does: a shadow
+    sweeping a wall, or a roof coming into view, turns unknown into occupied, never free into
+    occupied. The conflict is spread over ``motion_radius_m`` (the cells a vehicle's new
+    surface occupies lie near the cells it left or entered), counts above
+    ``motion_conflict_low`` (weaker conflict is the noise of object edges), saturates at ``motion_conflict_high`` and is remembered with time constant ``motion_memory_s``.
+    """
+    conflict = pred.static * evidence.free + pred.free * evidence.occupied
+    radius = max(int(round(params.motion_radius_m / params.grid.resolution_m)), 0)
+    size = 2 * radius + 1
+    # Separable max filter: a row pass, then a column pass.
+    near = jax.lax.reduce_window(conflict, -jnp.inf, jax.lax.max, (1, size), (1, 1), "SAME")
+    near = jax.lax.reduce_window(near, -jnp.inf, jax.lax.max, (size, 1), (1, 1), "SAME")
+    low, high = params.motion_conflict_low, params.motion_conflict_high
+    now = jnp.clip((near - low) / (high - low), 0.0, 1.0)
+    return jnp.maximum(previous_motion * jnp.exp(-dt / params.motion_memory_s), now)
+
+
+def _clear_vacancy(previous_dynamic, arrived, params: FilterParams):
+    """``(H, W)`` in [0, 1]: how clearly a cell's dynamic mass left it (0 below the threshold)."""
+    left_share = jnp.clip(1.0 - arrived / jnp.maximum(previous_dynamic, _TINY), 0.0, 1.0)
+    t = params.vacancy_threshold
+    return jnp.where(previous_dynamic > _TINY, jnp.clip((left_share - t) / (1.0 - t), 0.0, 1.0), 0.0)
+
+
+def update(pred: Prediction, evidence: Evidence, motion, params: FilterParams) -> Posterior:
     """Combine the prediction with the measurement masses (see the module docstring)."""
     m_occ, m_free = evidence.occupied, evidence.free
     m_unknown = jnp.clip(1.0 - m_occ - m_free, 0.0, 1.0)
+    # New occupancy is split static:dynamic by what the cell itself holds, with a prior mass
+    # kappa of ratio beta_0 (out of unknown: mostly static) or gamma_0 (out of predicted free
+    # space: mostly dynamic, the signature of a moving object). Static mass still in the cell
+    # explains reappearing occupancy (a static edge that flickered free for one scan); particles
+    # that moved in explain it as dynamic.
+    beta = params.unknown_birth_dynamic_fraction + (params.appearance_dynamic_fraction - params.unknown_birth_dynamic_fraction) * motion
     gamma = params.appearance_dynamic_fraction
-    # Occupancy re-observed out of unknown mass follows the cell's own static:dynamic ratio (the
-    # unknown part of an occupied cell is mostly aged occupancy of the same kind); a cell with no
-    # occupied mass falls back to the prior share beta.
-    kappa = params.unknown_birth_prior_mass
-    beta = (pred.dynamic + params.unknown_birth_dynamic_fraction * kappa) / (pred.static + pred.dynamic + kappa)
     norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)
     confirmed = (1.0 - m_free) * norm  # what happens to S and D masses
     new_occupancy = m_occ * norm
-    new_dynamic = (beta * pred.unknown + gamma * pred.free) * new_occupancy
+    # Vacated mass re-observed occupied had not moved: it returns as static.
+    fresh_unknown = pred.unknown - pred.vacated
+    new_dynamic = (beta * fresh_unknown + gamma * pred.free) * new_occupancy
+    new_static = ((1.0 - beta) * fresh_unknown + pred.vacated + (1.0 - gamma) * pred.free) * new_occupancy
     # Where particles predicted dynamic mass, they explain most of the new dynamic mass (share
     # rho = D_p / (D_p + p_B (1 - D_p))) and are scaled up; only the rest is born. This
     # multiplicative reweighting is what concentrates the particles on the right velocities.
@@ -237,7 +308,7 @@ def update(pred: Prediction, evidence: Evidence, params: FilterParams) -> Poster
     explained = pred.dynamic * explained_per_mass
     return Posterior(
         free=(pred.free * (1.0 - m_occ) + pred.unknown * m_free) * norm,
-        static=pred.static * confirmed + ((1.0 - beta) * pred.unknown + (1.0 - gamma) * pred.free) * new_occupancy,
+        static=pred.static * confirmed + new_static,
         unknown=pred.unknown * m_unknown * norm,
         dynamic_persistent=pred.dynamic * confirmed + explained,
         dynamic_birth=new_dynamic - explained,
@@ -273,11 +344,32 @@ def systematic_indices(weights, num_samples: int, u0):
     return jax.lax.cummax(owner)
 
 
-def birth(dynamic_birth, noise: StepNoise, params: FilterParams):
+def local_mean_velocity(particles: Particles, cell, params: FilterParams):
+    """``(H, W, 2)`` weighted mean velocity of the particles within ``motion_radius_m`` of each
+    cell, and ``(H, W)`` their total weight."""
+    grid = params.grid
+    w = particles.weight
+    sums = jax.ops.segment_sum(jnp.stack([w, w * particles.vx, w * particles.vy], -1), cell, grid.num_cells)
+    radius = max(int(round(params.motion_radius_m / grid.resolution_m)), 0)
+    size = 2 * radius + 1
+    # Separable box sum (a row pass, then a column pass): 2 (2r + 1) adds per cell, not (2r + 1)^2.
+    sums = jax.lax.reduce_window(sums.reshape(grid.shape + (3,)), 0.0, jax.lax.add, (1, size, 1), (1, 1, 1), "SAME")
+    sums = jax.lax.reduce_window(sums, 0.0, jax.lax.add, (size, 1, 1), (1, 1, 1), "SAME")
+    mass = sums[..., 0]
+    return sums[..., 1:] / jnp.maximum(mass, _TINY)[..., None], mass
+
+
+def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=None, near_mass=None):
     """Newborn particles carrying the newborn dynamic mass.
+
+    Every other newborn particle (odd indices) is born near the velocity of the dynamic mass
+    around its cell (``near_velocity``, with ``informed_birth_std_mps``) where there is such mass:
+    a vehicle's new surface moves with the rest of it. The others draw from the broad prior,
+    so a new object, or a change of speed, is still found.
 
     Args:
       dynamic_birth: ``(H, W)`` newborn dynamic mass.
+      near_velocity, near_mass: `local_mean_velocity` of the persistent particles (or None).
     Returns:
       ``(Particles (N_b,), placed (H, W) bool)``: ``placed`` marks the cells whose birth mass
       the newborn particles carry exactly (cells that drew at least one particle).
@@ -292,6 +384,10 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams):
     x = center[:, 0] + (0.5 - noise.birth_offset[:, 0]) * grid.resolution_m
     y = center[:, 1] + (0.5 - noise.birth_offset[:, 1]) * grid.resolution_m
     v = noise.birth_velocity * params.birth_velocity_std_mps
+    if near_velocity is not None:
+        informed = (jnp.arange(cell.shape[0]) % 2 == 1) & (near_mass.reshape(-1)[cell] > params.informed_birth_min_mass)
+        v_near = near_velocity.reshape(-1, 2)[cell] + noise.birth_velocity * params.informed_birth_std_mps
+        v = jnp.where(informed[:, None], v_near, v)
     speed = jnp.hypot(v[:, 0], v[:, 1])
     v = v * jnp.minimum(1.0, params.max_speed_mps / jnp.maximum(speed, _TINY))[:, None]
     placed = (per_cell.reshape(grid.shape) > 0) & (total > 0)
@@ -328,13 +424,15 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     check_scan("filter.step", points, mask, sensor_pose)
     evidence, sensor_diag = inverse_sensor_model(points, mask, sensor_pose, params)
     dt, dt_invalid = sanitize_dt(dt)
-    pred = predict(state, dt, noise, params)
-    post = update(pred, evidence, params)
+    pred = predict(state, dt, noise, params, evidence.occupied)
+    motion = motion_evidence(state.motion, pred, evidence, dt, params)
+    post = update(pred, evidence, motion, params)
 
     persistent = pred.particles._replace(
         weight=pred.particles.weight * post.particle_factor.reshape(-1)[pred.cell]
     )
-    newborn, placed = birth(post.dynamic_birth, noise, params)
+    near_velocity, near_mass = local_mean_velocity(persistent, pred.cell, params)
+    newborn, placed = birth(post.dynamic_birth, noise, params, near_velocity, near_mass)
     placed_birth = jnp.where(placed, post.dynamic_birth, 0.0)
     unplaced_birth = post.dynamic_birth - placed_birth
     dynamic = jnp.clip(post.dynamic_persistent + placed_birth, 0.0, 1.0)
@@ -344,7 +442,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
 
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), persistent, newborn)
     particles = resample(both, params.num_particles, noise.resample_u0)
-    new_state = FilterState(free, static, dynamic, unknown, particles)
+    new_state = FilterState(free, static, dynamic, unknown, particles, motion)
     diagnostics = StepDiagnostics(
         sensor=sensor_diag,
         dt_invalid=dt_invalid,
@@ -459,7 +557,7 @@ def _forecast(state: FilterState, params: FilterParams, key, dt: float, num_step
         pred = predict(carry, jnp.float32(dt), noise, params)
         # Particle weights capped as the cell's D (what `update` does with a vacuous measurement).
         particles = pred.particles._replace(weight=pred.particles.weight * pred.cap.reshape(-1)[pred.cell])
-        new = FilterState(pred.free, pred.static, pred.dynamic, pred.unknown, particles)
+        new = FilterState(pred.free, pred.static, pred.dynamic, pred.unknown, particles, carry.motion)
         return new, dogm_image(new)
 
     return jax.lax.scan(body, state, jax.random.split(key, num_steps))[1]

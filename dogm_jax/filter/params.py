@@ -15,7 +15,7 @@ from dogm_jax.checks import check_fields, flag, instance_of, integer, number
 from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
-_STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free")
+_STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,14 +48,28 @@ class FilterParams:
       position_noise_m_per_sqrt_s: position jitter of the particles, std per sqrt(second).
       birth_velocity_std_mps: std of each velocity component of newborn particles.
       max_speed_mps: newborn velocities are clipped to this speed (> 0).
+      informed_birth_std_mps / informed_birth_min_mass: every other newborn particle is born
+        at the mean velocity of the dynamic mass within ``motion_radius_m`` (plus this noise)
+        where that mass exceeds ``informed_birth_min_mass``; the others use the broad prior.
       unknown_birth_dynamic_fraction: share of the occupancy newly seen in unknown space that is
-        born dynamic (the rest is born static), in [0, 1].
-      unknown_birth_prior_mass: where a cell already holds occupied mass, occupancy re-observed
-        out of its unknown mass is split like that mass, S:D; this prior mass (> 0) of ratio
-        ``unknown_birth_dynamic_fraction`` is mixed in, so an empty cell uses the prior alone.
+        born dynamic where nothing has moved nearby lately, in [0, 1] (a shadow sweeping a wall,
+        a roof coming into view: new occupancy out of unknown is no evidence of motion).
       appearance_dynamic_fraction: share of the occupancy appearing where free space was
         predicted that is born dynamic (the rest is born static), in [0, 1]. This conflict is the
-        signature of a moving object.
+        signature of a moving object. Occupancy out of unknown space near recent motion is born
+        dynamic in a share between the two, by the motion evidence.
+      motion_radius_m (static): how far motion evidence (conflict between prediction and
+        measurement) reaches, and the neighbourhood of the informed birth.
+      motion_conflict_low / motion_conflict_high: conflict below ``low`` is no motion (object
+        edges flicker weakly); at ``high`` the evidence is full.
+      motion_memory_s: time constant with which motion evidence is forgotten (> 0).
+      vacancy_check: in [0, 1]; particles that leave a cell the scan still measures occupied lose
+        this share of the weight the contradiction accounts for (1: all of it).
+      vacancy_threshold: in [0, 1); a cell counts as vacated only where more than this share of
+        its dynamic mass left (net of what moved in), so the particle exchange inside a moving
+        vehicle does not count.
+      birth_probability: p_B of the particle DOGM (Nuss et al.): the share of new dynamic mass
+        that persistent particles in a cell leave to newborn ones, in (0, 1).
     """
 
     grid: GridSpec = dataclasses.field(default_factory=GridSpec.paper)
@@ -78,10 +92,16 @@ class FilterParams:
     position_noise_m_per_sqrt_s: float = 0.2
     birth_velocity_std_mps: float = 8.0
     max_speed_mps: float = 30.0
+    informed_birth_std_mps: float = 1.0
+    informed_birth_min_mass: float = 0.5
     unknown_birth_dynamic_fraction: float = 0.1
-    unknown_birth_prior_mass: float = 0.1
+    motion_radius_m: float = 1.0
+    motion_conflict_low: float = 0.2
+    motion_conflict_high: float = 0.5
+    motion_memory_s: float = 0.5
     appearance_dynamic_fraction: float = 0.9
-    vacated_free_fraction: float = 0.5
+    vacancy_check: float = 1.0
+    vacancy_threshold: float = 0.5
     birth_probability: float = 0.02
 
     def __post_init__(self):
@@ -95,14 +115,19 @@ class FilterParams:
             "hit_range_std_m": positive, "occupied_mass": mass, "free_mass_near": mass, "free_mass_far": mass,
             "ageing_time_constant_s": positive, "velocity_noise_mps_per_sqrt_s": non_negative,
             "position_noise_m_per_sqrt_s": non_negative, "birth_velocity_std_mps": non_negative, "max_speed_mps": positive,
-            "unknown_birth_dynamic_fraction": fraction, "unknown_birth_prior_mass": positive,
-            "appearance_dynamic_fraction": fraction, "vacated_free_fraction": fraction, "birth_probability": mass,
+            "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
+            "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
+            "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
         }, skip_unless_concrete=tuple(f.name for f in dataclasses.fields(self) if f.name not in _STATIC_FIELDS))
         if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
             if self.min_range_m >= self.max_range_m:
                 raise ConfigError(
                     f"FilterParams.min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
                 )
+        if _is_concrete_number(self.motion_conflict_low) and _is_concrete_number(self.motion_conflict_high):
+            if self.motion_conflict_low >= self.motion_conflict_high:
+                raise ConfigError(f"FilterParams.motion_conflict_low ({self.motion_conflict_low}) must be below "
+                                  f"motion_conflict_high ({self.motion_conflict_high})")
         if _is_concrete_number(self.ground_max_height_m) and _is_concrete_number(self.obstacle_max_height_m):
             if self.ground_max_height_m >= self.obstacle_max_height_m:
                 raise ConfigError(

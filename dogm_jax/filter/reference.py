@@ -52,6 +52,7 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     has_hit = np.isfinite(r_hit)
     no_return = params.max_range_m if params.no_return_is_free else 0.0
     r_reach = np.where(has_hit, r_hit, np.where(r_ground > 0, r_ground, f32(no_return)))
+    r_reach = np.minimum(r_reach, np.minimum(np.roll(r_reach, 1), np.roll(r_reach, -1)))
 
     cx, cy = grid.cell_centers(np)
     dx, dy = cx - sx, cy - sy
@@ -65,11 +66,32 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     free = np.where((cell_range < r_reach[cell_bin]) & in_range, free_at_range * (1 - g), f32(0))
     occupied = f32(params.occupied_mass) * g
     flat, inside = grid.flat_index(xyz[:, :2])
-    hit_cells = np.zeros(grid.num_cells, bool)
-    hit_cells[flat[obstacle & inside]] = True
-    occupied = np.where(hit_cells.reshape(grid.shape), f32(params.occupied_mass), occupied)
-    free = np.minimum(free, 1 - occupied)
+    hit_range = np.full(grid.num_cells, np.inf, f32)
+    np.minimum.at(hit_range, flat[obstacle & inside], rng[obstacle & inside])
+    hit_range = hit_range.reshape(grid.shape)
+    occupied = np.where(np.isfinite(hit_range), f32(params.occupied_mass), occupied)
+    beside_hit = -_window(-hit_range, 1, np.max) < cell_range + f32(0.5 * grid.resolution_m)
+    free = np.where(beside_hit, f32(0), np.minimum(free, 1 - occupied))
     return occupied.astype(f32), free.astype(f32)
+
+
+def _window(values, radius, reduce):
+    """``reduce`` (np.max or np.sum) over the ``(2r + 1)^2`` cells around each cell of ``(H, W[, C])``; outside the grid ignored.
+
+    Computed separably (along rows, then columns), which gives the same max and the same sum.
+    """
+    pad_value = 0 if reduce is np.sum else (False if values.dtype == bool else -np.inf)
+    size = 2 * radius + 1
+    for axis in (1, 0):
+        pad = [(0, 0)] * values.ndim
+        pad[axis] = (radius, radius)
+        padded = np.pad(values, pad, constant_values=pad_value)
+        values = reduce(np.lib.stride_tricks.sliding_window_view(padded, size, axis=axis), axis=-1).astype(values.dtype)
+    return values
+
+
+def _radius_cells(params: FilterParams) -> int:
+    return max(int(round(params.motion_radius_m / params.grid.resolution_m)), 0)
 
 
 def systematic_indices(weights, num_samples, u0):
@@ -95,6 +117,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     # --- predict ---
     keep = np.exp(-dt / f32(params.ageing_time_constant_s))
     p = state.particles
+    source_cell, _ = grid.flat_index(np.stack([p.x, p.y], -1))
     sig_v = f32(params.velocity_noise_mps_per_sqrt_s) * np.sqrt(dt)
     sig_p = f32(params.position_noise_m_per_sqrt_s) * np.sqrt(dt)
     vx = p.vx + sig_v * noise.velocity[:, 0]
@@ -107,30 +130,55 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     alive = (p.weight > 0) & finite & inside
     weight = np.where(alive, p.weight * keep, f32(0))
     cell = np.where(alive, cell, 0)
+    previous_dynamic = keep * state.dynamic
+
+    def clear_vacancy(arrived):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            left = np.clip(1 - arrived / np.maximum(previous_dynamic, f32(1e-12)), 0, 1)
+        t = f32(params.vacancy_threshold)
+        return np.where(previous_dynamic > 1e-12, np.clip((left - t) / (1 - t), 0, 1), f32(0)).astype(f32)
+
+    arrived = np.minimum(np.bincount(cell, weights=weight, minlength=num_cells).astype(f32).reshape(grid.shape), f32(1))
+    contradiction = f32(params.vacancy_check) * m_occ * clear_vacancy(arrived)
+    weight = (weight * (1 - contradiction.reshape(-1)[source_cell])).astype(f32)
     dynamic_raw = np.bincount(cell, weights=weight, minlength=num_cells).astype(f32).reshape(grid.shape)
     dynamic = np.minimum(dynamic_raw, f32(1))
     cap = np.where(dynamic_raw > 1, dynamic / np.maximum(dynamic_raw, f32(1e-12)), f32(1))
-    vacated = np.maximum(keep * state.dynamic - dynamic, f32(0))
-    free, static = keep * state.free + f32(params.vacated_free_fraction) * vacated, keep * state.static
+    vacated = np.maximum(previous_dynamic - dynamic, f32(0)) * clear_vacancy(dynamic)
+    free, static = keep * state.free, keep * state.static
     fs = free + static
     scale = np.where(fs > 1 - dynamic, (1 - dynamic) / np.maximum(fs, f32(1e-12)), f32(1))
     free, static = free * scale, static * scale
     unknown = np.clip(1 - free - static - dynamic, 0, 1)
+    vacated = np.minimum(vacated, unknown)
+
+    # --- motion evidence ---
+    conflict = static * m_free + free * m_occ
+    low, high = f32(params.motion_conflict_low), f32(params.motion_conflict_high)
+    now = np.clip((_window(conflict, _radius_cells(params), np.max) - low) / (high - low), 0, 1)
+    motion = np.maximum(state.motion * np.exp(-dt / f32(params.motion_memory_s)), now).astype(f32)
 
     # --- update ---
-    gamma = f32(params.appearance_dynamic_fraction)
-    kappa = f32(params.unknown_birth_prior_mass)
-    beta = (dynamic + f32(params.unknown_birth_dynamic_fraction) * kappa) / (static + dynamic + kappa)
+    beta0, gamma = f32(params.unknown_birth_dynamic_fraction), f32(params.appearance_dynamic_fraction)
+    beta = beta0 + (gamma - beta0) * motion
     norm = 1 / (1 - (static + dynamic) * m_free)
     confirmed = (1 - m_free) * norm
     new_occupancy = m_occ * norm
     post_free = (free * (1 - m_occ) + unknown * m_free) * norm
-    post_static = static * confirmed + ((1 - beta) * unknown + (1 - gamma) * free) * new_occupancy
-    new_dynamic = (beta * unknown + gamma * free) * new_occupancy
+    fresh_unknown = unknown - vacated
+    post_static = static * confirmed + ((1 - beta) * fresh_unknown + vacated + (1 - gamma) * free) * new_occupancy
+    new_dynamic = (beta * fresh_unknown + gamma * free) * new_occupancy
     explained_per_mass = new_dynamic / (dynamic + f32(params.birth_probability) * (1 - dynamic))
     dynamic_persistent = dynamic * confirmed + dynamic * explained_per_mass
     dynamic_birth = new_dynamic - dynamic * explained_per_mass
     persistent_weight = weight * (cap * (confirmed + explained_per_mass)).reshape(-1)[cell]
+
+    # --- local velocity of the persistent particles (informed birth) ---
+    sums = np.stack([np.bincount(cell, weights=w, minlength=num_cells) for w in
+                     (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0))], -1)
+    sums = _window(sums.astype(f32).reshape(grid.shape + (3,)), _radius_cells(params), np.sum)
+    near_mass = sums[..., 0]
+    near_velocity = sums[..., 1:] / np.maximum(near_mass, f32(1e-12))[..., None]
 
     # --- birth ---
     flat_birth = dynamic_birth.reshape(-1)
@@ -142,6 +190,9 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     born_x = center[:, 0] + (f32(0.5) - noise.birth_offset[:, 0]) * f32(grid.resolution_m)
     born_y = center[:, 1] + (f32(0.5) - noise.birth_offset[:, 1]) * f32(grid.resolution_m)
     v = noise.birth_velocity * f32(params.birth_velocity_std_mps)
+    informed = (np.arange(len(born_cell)) % 2 == 1) & (near_mass.reshape(-1)[born_cell] > params.informed_birth_min_mass)
+    v_near = near_velocity.reshape(-1, 2)[born_cell] + noise.birth_velocity * f32(params.informed_birth_std_mps)
+    v = np.where(informed[:, None], v_near, v)
     speed = np.hypot(v[:, 0], v[:, 1])
     v = v * np.minimum(f32(1), f32(params.max_speed_mps) / np.maximum(speed, f32(1e-12)))[:, None]
     placed = (per_cell.reshape(grid.shape) > 0) & (total_birth > 0)
@@ -163,5 +214,5 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
         np.full(n, all_w.sum(dtype=f32) / f32(n), f32),
     )
     return FilterState(
-        post_free.astype(f32), new_static.astype(f32), new_dynamic.astype(f32), new_unknown.astype(f32), particles
+        post_free.astype(f32), new_static.astype(f32), new_dynamic.astype(f32), new_unknown.astype(f32), particles, motion
     )

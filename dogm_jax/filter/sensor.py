@@ -126,6 +126,11 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     no_return_reach = params.max_range_m if params.no_return_is_free else 0.0
     has_ground = r_ground > 0.0
     r_reach = jnp.where(has_hit, r_hit, jnp.where(has_ground, r_ground, no_return_reach))
+    # A cell is free only as far as the beams of its bin's neighbours reached too: a cell beside
+    # an object's edge is crossed by the beams that miss the object, but the object may cover
+    # part of it, so it is hit in some scans and not in others as the ego moves; calling it
+    # free in between would make a static edge flicker like a moving one.
+    r_reach = jnp.minimum(r_reach, jnp.minimum(jnp.roll(r_reach, 1), jnp.roll(r_reach, -1)))
 
     cx, cy = grid.cell_centers()
     dx, dy = cx - sensor_xy[0], cy - sensor_xy[1]
@@ -146,10 +151,15 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
 
     # Splat the obstacle points into their own cells.
     flat, inside = grid.flat_index(xyz[:, :2])
-    hit_cell = jax.ops.segment_max((is_obstacle & inside).astype(jnp.float32), flat, grid.num_cells)
-    hit_cell = hit_cell.reshape(grid.shape) > 0
-    occupied = jnp.where(hit_cell, params.occupied_mass, occupied)
-    free = jnp.minimum(free, 1.0 - occupied)
+    hit_range = jax.ops.segment_min(jnp.where(is_obstacle & inside, rng, inf), flat, grid.num_cells).reshape(grid.shape)
+    occupied = jnp.where(hit_range < inf, params.occupied_mass, occupied)
+    # No free evidence beside a hit at the same range or nearer: a cell that an object only
+    # partly covers is hit in some scans and not in others as the ego moves, and calling it
+    # free in between would make a static edge flicker like a moving one. (Cells in front of
+    # a hit, nearer the sensor, stay free: that is where a receding object's face just was.)
+    near_hit_range = jax.lax.reduce_window(hit_range, inf, jax.lax.min, (3, 3), (1, 1), "SAME")
+    beside_hit = near_hit_range < cell_range + 0.5 * grid.resolution_m
+    free = jnp.where(beside_hit, 0.0, jnp.minimum(free, 1.0 - occupied))
 
     diag = diag._replace(points_obstacle_outside_grid=jnp.sum(is_obstacle & ~inside, dtype=jnp.int32))
     return Evidence(occupied=occupied.astype(jnp.float32), free=free.astype(jnp.float32)), diag
