@@ -61,7 +61,7 @@ def _near_grid(grid: GridSpec, points, margin) -> bool:
                        & (points[:, 1] > grid.y_min_m - margin) & (points[:, 1] < grid.y_max_m + margin)))
 
 
-def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+def area_weights(n_in: int, n_out: int) -> np.ndarray:
     """``(n_out, n_in)``: fraction of each output cell covered by each input cell (rows sum to 1)."""
     edges_in = np.arange(n_in + 1) / n_in
     edges_out = np.arange(n_out + 1) / n_out
@@ -78,6 +78,6 @@ def area_resize(image, size: tuple[int, int]) -> np.ndarray:
     and vehicle area are preserved in metres.
     """
     image = np.asarray(image, np.float32)
-    rows = _area_weights(image.shape[-3], size[0]).astype(np.float32)
-    cols = _area_weights(image.shape[-2], size[1]).astype(np.float32)
+    rows = area_weights(image.shape[-3], size[0]).astype(np.float32)
+    cols = area_weights(image.shape[-2], size[1]).astype(np.float32)
     return np.einsum("ih,...hwc,jw->...ijc", rows, image, cols, optimize=True).astype(np.float32)

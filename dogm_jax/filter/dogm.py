@@ -92,7 +92,7 @@ class FilterState(NamedTuple):
     dynamic: jax.Array
     unknown: jax.Array
     particles: Particles
-    motion: jax.Array  # (H, W) recent motion evidence nearby, in [0, 1] (see `motion_evidence`)
+    motion: jax.Array  # (Hc, Wc) recent motion evidence per block of cells, in [0, 1] (see `motion_evidence`)
 
 
 class StepNoise(NamedTuple):
@@ -149,27 +149,45 @@ def init(params: FilterParams) -> FilterState:
     shape = params.grid.shape
     zeros = jnp.zeros(shape, jnp.float32)
     p = jnp.zeros((params.num_particles,), jnp.float32)
-    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p), zeros)
+    _, hc, wc = motion_blocks(params)
+    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p), jnp.zeros((hc, wc), jnp.float32))
 
 
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
     """Draw the random numbers of one step from ``key``."""
     n, nb = params.num_particles, params.num_birth_particles
-    k = jax.random.split(key, 4)
+    # All of it comes from a counter-based hash of (index, a per-step seed drawn from the key)
+    # instead of threefry: threefry's 20 rounds cost ~6 ms for 2N words at N = 2^18 on a 2-core
+    # CPU, the hash (a Weyl sequence through murmur3's 32-bit finaliser, as in SplitMix)
+    # ~0.3 ms. Each 32-bit word gives two 16-bit uniforms (65,536 levels are plenty for noise).
+    seeds = jax.random.bits(key, (3,), jnp.uint32)
+    words = _hash32(jnp.arange(2 * (n + nb), dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + seeds[0])
+    uniform = (jnp.stack([words & 0xFFFF, words >> 16], -1).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)  # (2(n + nb), 2)
     # Process noise is uniform on [-sqrt(3), sqrt(3)] (unit variance), not Gaussian: inside the
     # step the Gaussian's erf_inv over 4N numbers cost ~20 ms per step on a 2-core CPU, and the
     # shape of a per-step random walk hardly matters (its sum over steps is near-Gaussian anyway).
     half_width = 3.0**0.5
-    process = jax.random.uniform(k[0], (2 * n, 2), jnp.float32, -half_width, half_width)
-    u0 = jax.random.uniform(k[3], (2,), jnp.float32)
+    process = (2.0 * uniform[: 2 * n] - 1.0) * half_width
+    birth_u = uniform[2 * n :]
+    # Newborn velocities are Gaussian (Box-Muller): the prior's shape matters there.
+    radius = jnp.sqrt(-2.0 * jnp.log(birth_u[nb:, 0]))
+    angle = 2.0 * jnp.pi * birth_u[nb:, 1]
+    u0 = (seeds[1:] >> 8).astype(jnp.float32) * (1.0 / 16777216.0)  # 24-bit uniforms in [0, 1)
     return StepNoise(
         position=process[:n],
         velocity=process[n:],
-        birth_offset=jax.random.uniform(k[1], (nb, 2), jnp.float32),
-        birth_velocity=jax.random.normal(k[2], (nb, 2), jnp.float32),
+        birth_offset=birth_u[:nb],
+        birth_velocity=jnp.stack([radius * jnp.cos(angle), radius * jnp.sin(angle)], -1),
         birth_u0=u0[0],
         resample_u0=u0[1],
     )
+
+
+def _hash32(x):
+    """murmur3's 32-bit finaliser: a bijection of uint32 whose output bits look independent."""
+    x = (x ^ (x >> 16)) * jnp.uint32(0x85EBCA6B)
+    x = (x ^ (x >> 13)) * jnp.uint32(0xC2B2AE35)
+    return x ^ (x >> 16)
 
 
 def sanitize_dt(dt):
@@ -253,23 +271,58 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
     )
 
 
+def motion_blocks(params: FilterParams) -> tuple[int, int, int]:
+    """``(b, Hc, Wc)``: motion evidence and the informed birth work on blocks of ``b x b`` cells
+    (``b`` = ``motion_radius_m`` in cells, at least 1), a ``(Hc, Wc)`` grid of them; a block's
+    neighbourhood is itself and its 8 neighbours. Blocks instead of a sliding window over cells:
+    the sliding 21 x 21 passes over 600 x 600 cells cost ~15 ms per step on a 2-core CPU."""
+    b = max(int(round(params.motion_radius_m / params.grid.resolution_m)), 1)
+    rows, cols = params.grid.shape
+    return b, -(-rows // b), -(-cols // b)
+
+
+def block_index(cell, params: FilterParams):
+    """Block (flat, in ``(Hc, Wc)``) of flat cell indices ``cell`` (any shape)."""
+    b, _, wc = motion_blocks(params)
+    cols = params.grid.cols
+    return (cell // cols // b) * wc + (cell % cols) // b
+
+
+def _block_max(values, params: FilterParams):
+    """``(H, W)`` non-negative -> ``(Hc, Wc)`` maximum over each block."""
+    b, hc, wc = motion_blocks(params)
+    rows, cols = params.grid.shape
+    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols)))
+    return padded.reshape(hc, b, wc, b).max(axis=(1, 3))
+
+
+def _neighbourhood(blocks, reduce, init):
+    """``(Hc, Wc[, C])`` -> the same reduced over each block's 3 x 3 neighbourhood (inside the grid)."""
+    window = (3, 3) + (1,) * (blocks.ndim - 2)
+    return jax.lax.reduce_window(blocks, init, reduce, window, (1,) * blocks.ndim, "SAME")
+
+
+def blocks_to_cells(blocks, params: FilterParams):
+    """``(Hc, Wc)`` -> ``(H, W)``: every cell takes its block's value."""
+    b, _, _ = motion_blocks(params)
+    rows, cols = params.grid.shape
+    return jnp.repeat(jnp.repeat(blocks, b, axis=0), b, axis=1)[:rows, :cols]
+
+
 def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
-    """``(H, W)`` in [0, 1]: has something moved near this cell lately?
+    """``(Hc, Wc)`` in [0, 1] (blocks, see `motion_blocks`): has something moved nearby lately?
 
     Motion shows as conflict between prediction and measurement: occupancy measured where free
     space was predicted (an object arrived) and free space measured where occupancy was
     predicted (it left). Static objects do not produce it, whatever the ego does: a shadow
     sweeping a wall, or a roof coming into view, turns unknown into occupied, never free into
-    occupied. The conflict is spread over ``motion_radius_m`` (the cells a vehicle's new
-    surface occupies lie near the cells it left or entered), counts above
-    ``motion_conflict_low`` (weaker conflict is the noise of object edges), saturates at ``motion_conflict_high`` and is remembered with time constant ``motion_memory_s``.
+    occupied. The conflict counts in its block's neighbourhood (the cells a vehicle's new
+    surface occupies lie near the cells it left or entered), above ``motion_conflict_low``
+    (weaker conflict is the noise of object edges), saturates at ``motion_conflict_high`` and is
+    remembered with time constant ``motion_memory_s``.
     """
     conflict = pred.static * evidence.free + pred.free * evidence.occupied
-    radius = max(int(round(params.motion_radius_m / params.grid.resolution_m)), 0)
-    size = 2 * radius + 1
-    # Separable max filter: a row pass, then a column pass.
-    near = jax.lax.reduce_window(conflict, -jnp.inf, jax.lax.max, (1, size), (1, 1), "SAME")
-    near = jax.lax.reduce_window(near, -jnp.inf, jax.lax.max, (size, 1), (1, 1), "SAME")
+    near = _neighbourhood(_block_max(conflict, params), jax.lax.max, -jnp.inf)
     low, high = params.motion_conflict_low, params.motion_conflict_high
     now = jnp.clip((near - low) / (high - low), 0.0, 1.0)
     return jnp.maximum(previous_motion * jnp.exp(-dt / params.motion_memory_s), now)
@@ -291,8 +344,8 @@ def update(pred: Prediction, evidence: Evidence, motion, params: FilterParams) -
     # space: mostly dynamic, the signature of a moving object). Static mass still in the cell
     # explains reappearing occupancy (a static edge that flickered free for one scan); particles
     # that moved in explain it as dynamic.
-    beta = params.unknown_birth_dynamic_fraction + (params.appearance_dynamic_fraction - params.unknown_birth_dynamic_fraction) * motion
-    gamma = params.appearance_dynamic_fraction
+    beta0, gamma = params.unknown_birth_dynamic_fraction, params.appearance_dynamic_fraction
+    beta = beta0 + (gamma - beta0) * blocks_to_cells(motion, params)
     norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)
     confirmed = (1.0 - m_free) * norm  # what happens to S and D masses
     new_occupancy = m_occ * norm
@@ -345,16 +398,12 @@ def systematic_indices(weights, num_samples: int, u0):
 
 
 def local_mean_velocity(particles: Particles, cell, params: FilterParams):
-    """``(H, W, 2)`` weighted mean velocity of the particles within ``motion_radius_m`` of each
-    cell, and ``(H, W)`` their total weight."""
-    grid = params.grid
+    """Weighted mean velocity ``(Hc, Wc, 2)`` of the particles in each block's neighbourhood
+    (see `motion_blocks`) and ``(Hc, Wc)`` their total weight."""
+    _, hc, wc = motion_blocks(params)
     w = particles.weight
-    sums = jax.ops.segment_sum(jnp.stack([w, w * particles.vx, w * particles.vy], -1), cell, grid.num_cells)
-    radius = max(int(round(params.motion_radius_m / grid.resolution_m)), 0)
-    size = 2 * radius + 1
-    # Separable box sum (a row pass, then a column pass): 2 (2r + 1) adds per cell, not (2r + 1)^2.
-    sums = jax.lax.reduce_window(sums.reshape(grid.shape + (3,)), 0.0, jax.lax.add, (1, size, 1), (1, 1, 1), "SAME")
-    sums = jax.lax.reduce_window(sums, 0.0, jax.lax.add, (size, 1, 1), (1, 1, 1), "SAME")
+    sums = jax.ops.segment_sum(jnp.stack([w, w * particles.vx, w * particles.vy], -1), block_index(cell, params), hc * wc)
+    sums = _neighbourhood(sums.reshape(hc, wc, 3), jax.lax.add, 0.0)
     mass = sums[..., 0]
     return sums[..., 1:] / jnp.maximum(mass, _TINY)[..., None], mass
 
@@ -369,7 +418,7 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
 
     Args:
       dynamic_birth: ``(H, W)`` newborn dynamic mass.
-      near_velocity, near_mass: `local_mean_velocity` of the persistent particles (or None).
+      near_velocity, near_mass: `local_mean_velocity` of the persistent particles, per block (or None).
     Returns:
       ``(Particles (N_b,), placed (H, W) bool)``: ``placed`` marks the cells whose birth mass
       the newborn particles carry exactly (cells that drew at least one particle).
@@ -385,8 +434,9 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
     y = center[:, 1] + (0.5 - noise.birth_offset[:, 1]) * grid.resolution_m
     v = noise.birth_velocity * params.birth_velocity_std_mps
     if near_velocity is not None:
-        informed = (jnp.arange(cell.shape[0]) % 2 == 1) & (near_mass.reshape(-1)[cell] > params.informed_birth_min_mass)
-        v_near = near_velocity.reshape(-1, 2)[cell] + noise.birth_velocity * params.informed_birth_std_mps
+        block = block_index(cell, params)
+        informed = (jnp.arange(cell.shape[0]) % 2 == 1) & (near_mass.reshape(-1)[block] > params.informed_birth_min_mass)
+        v_near = near_velocity.reshape(-1, 2)[block] + noise.birth_velocity * params.informed_birth_std_mps
         v = jnp.where(informed[:, None], v_near, v)
     speed = jnp.hypot(v[:, 0], v[:, 1])
     v = v * jnp.minimum(1.0, params.max_speed_mps / jnp.maximum(speed, _TINY))[:, None]

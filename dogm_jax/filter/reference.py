@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dogm_jax.filter import sensor
 from dogm_jax.filter.dogm import FilterState, Particles, StepNoise
 from dogm_jax.filter.params import FilterParams
 
@@ -41,8 +42,7 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     bins = params.num_azimuth_bins
 
     def azimuth_bin(dx, dy):
-        b = np.floor((np.arctan2(dy, dx) + f32(np.pi)) * f32(bins / (2 * np.pi))).astype(np.int64)
-        return np.clip(b, 0, bins - 1)
+        return sensor.azimuth_bin(dx, dy, bins, np)
 
     point_bin = azimuth_bin(xyz[:, 0] - sx, xyz[:, 1] - sy)
     r_hit = np.full(bins, np.inf, f32)
@@ -76,22 +76,25 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
 
 
 def _window(values, radius, reduce):
-    """``reduce`` (np.max or np.sum) over the ``(2r + 1)^2`` cells around each cell of ``(H, W[, C])``; outside the grid ignored.
-
-    Computed separably (along rows, then columns), which gives the same max and the same sum.
-    """
-    pad_value = 0 if reduce is np.sum else (False if values.dtype == bool else -np.inf)
-    size = 2 * radius + 1
-    for axis in (1, 0):
-        pad = [(0, 0)] * values.ndim
-        pad[axis] = (radius, radius)
-        padded = np.pad(values, pad, constant_values=pad_value)
-        values = reduce(np.lib.stride_tricks.sliding_window_view(padded, size, axis=axis), axis=-1).astype(values.dtype)
-    return values
+    """``reduce`` (np.max or np.sum) over the ``(2r + 1)^2`` cells around each cell of ``(H, W[, C])``; outside the grid ignored."""
+    pad_value = 0 if reduce is np.sum else -np.inf
+    pad = [(radius, radius), (radius, radius)] + [(0, 0)] * (values.ndim - 2)
+    padded = np.pad(values, pad, constant_values=pad_value)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (2 * radius + 1, 2 * radius + 1), axis=(0, 1))
+    return reduce(windows, axis=(-2, -1)).astype(values.dtype)
 
 
-def _radius_cells(params: FilterParams) -> int:
-    return max(int(round(params.motion_radius_m / params.grid.resolution_m)), 0)
+def _blocks(params: FilterParams):
+    """``(b, Hc, Wc)`` as `dogm.motion_blocks`."""
+    b = max(int(round(params.motion_radius_m / params.grid.resolution_m)), 1)
+    rows, cols = params.grid.shape
+    return b, -(-rows // b), -(-cols // b)
+
+
+def _block_of(cell, params: FilterParams):
+    b, _, wc = _blocks(params)
+    cols = params.grid.cols
+    return (cell // cols // b) * wc + (cell % cols) // b
 
 
 def systematic_indices(weights, num_samples, u0):
@@ -155,12 +158,14 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     # --- motion evidence ---
     conflict = static * m_free + free * m_occ
     low, high = f32(params.motion_conflict_low), f32(params.motion_conflict_high)
-    now = np.clip((_window(conflict, _radius_cells(params), np.max) - low) / (high - low), 0, 1)
+    b, hc, wc = _blocks(params)
+    padded = np.pad(conflict, ((0, hc * b - grid.rows), (0, wc * b - grid.cols)))
+    now = np.clip((_window(padded.reshape(hc, b, wc, b).max(axis=(1, 3)), 1, np.max) - low) / (high - low), 0, 1)
     motion = np.maximum(state.motion * np.exp(-dt / f32(params.motion_memory_s)), now).astype(f32)
 
     # --- update ---
     beta0, gamma = f32(params.unknown_birth_dynamic_fraction), f32(params.appearance_dynamic_fraction)
-    beta = beta0 + (gamma - beta0) * motion
+    beta = beta0 + (gamma - beta0) * np.repeat(np.repeat(motion, b, 0), b, 1)[: grid.rows, : grid.cols]
     norm = 1 / (1 - (static + dynamic) * m_free)
     confirmed = (1 - m_free) * norm
     new_occupancy = m_occ * norm
@@ -174,9 +179,10 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     persistent_weight = weight * (cap * (confirmed + explained_per_mass)).reshape(-1)[cell]
 
     # --- local velocity of the persistent particles (informed birth) ---
-    sums = np.stack([np.bincount(cell, weights=w, minlength=num_cells) for w in
+    block = _block_of(cell, params)
+    sums = np.stack([np.bincount(block, weights=w, minlength=hc * wc) for w in
                      (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0))], -1)
-    sums = _window(sums.astype(f32).reshape(grid.shape + (3,)), _radius_cells(params), np.sum)
+    sums = _window(sums.astype(f32).reshape(hc, wc, 3), 1, np.sum)
     near_mass = sums[..., 0]
     near_velocity = sums[..., 1:] / np.maximum(near_mass, f32(1e-12))[..., None]
 
@@ -190,8 +196,9 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     born_x = center[:, 0] + (f32(0.5) - noise.birth_offset[:, 0]) * f32(grid.resolution_m)
     born_y = center[:, 1] + (f32(0.5) - noise.birth_offset[:, 1]) * f32(grid.resolution_m)
     v = noise.birth_velocity * f32(params.birth_velocity_std_mps)
-    informed = (np.arange(len(born_cell)) % 2 == 1) & (near_mass.reshape(-1)[born_cell] > params.informed_birth_min_mass)
-    v_near = near_velocity.reshape(-1, 2)[born_cell] + noise.birth_velocity * f32(params.informed_birth_std_mps)
+    born_block = _block_of(born_cell, params)
+    informed = (np.arange(len(born_cell)) % 2 == 1) & (near_mass.reshape(-1)[born_block] > params.informed_birth_min_mass)
+    v_near = near_velocity.reshape(-1, 2)[born_block] + noise.birth_velocity * f32(params.informed_birth_std_mps)
     v = np.where(informed[:, None], v_near, v)
     speed = np.hypot(v[:, 0], v[:, 1])
     v = v * np.minimum(f32(1), f32(params.max_speed_mps) / np.maximum(speed, f32(1e-12)))[:, None]

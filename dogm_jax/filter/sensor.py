@@ -96,11 +96,34 @@ def classify_points(points, mask, sensor_pose, params: FilterParams):
     return xyz, rng, is_ground, is_obstacle, sensor_xy, diagnostics
 
 
-def azimuth_bin(dx, dy, num_bins: int):
+# Minimax coefficients of atan(z) / z in z^2 on [0, 1] (odd polynomial, degree 11).
+_ATAN_COEFFICIENTS = (0.99997726, -0.33262347, 0.19354346, -0.11643287, 0.05265332, -0.01172120)
+
+
+def azimuth(dx, dy, xp=jnp):
+    """``atan2(dy, dx)`` in ``[-pi, pi]`` within 2e-6 rad, by an octant reduction and a polynomial.
+
+    XLA's CPU ``atan2`` is a scalar call per element: over the 360,000 cells of the paper's grid
+    it cost ~8 ms of each filter step on a 2-core CPU; this costs ~0.5 ms (all multiplies and
+    adds). ``xp=numpy`` computes the same in NumPy (the reference filter), float32 like JAX.
+    """
+    f32 = xp.float32
+    ax, ay = xp.abs(dx).astype(f32), xp.abs(dy).astype(f32)
+    z = xp.minimum(ax, ay) / xp.maximum(xp.maximum(ax, ay), f32(1e-30))
+    z2 = z * z
+    poly = f32(_ATAN_COEFFICIENTS[-1])
+    for c in _ATAN_COEFFICIENTS[-2::-1]:
+        poly = f32(c) + z2 * poly
+    angle = z * poly
+    angle = xp.where(ay > ax, f32(xp.pi / 2) - angle, angle)
+    angle = xp.where(dx < 0, f32(xp.pi) - angle, angle)
+    return xp.where(dy < 0, -angle, angle)
+
+
+def azimuth_bin(dx, dy, num_bins: int, xp=jnp):
     """Azimuth bin in ``[0, num_bins)`` of direction ``(dx, dy)`` (any matching shapes)."""
-    azimuth = jnp.arctan2(dy, dx)  # [-pi, pi]
-    b = jnp.floor((azimuth + jnp.pi) * (num_bins / (2.0 * jnp.pi))).astype(jnp.int32)
-    return jnp.clip(b, 0, num_bins - 1)
+    b = xp.floor((azimuth(dx, dy, xp) + xp.float32(xp.pi)) * xp.float32(num_bins / (2.0 * xp.pi))).astype(xp.int32)
+    return xp.clip(b, 0, num_bins - 1)
 
 
 def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
