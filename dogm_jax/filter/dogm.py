@@ -31,7 +31,7 @@ appearance_dynamic_fraction`` (occupancy appearing in predicted free space is wh
 does) and ``beta = beta_0 + (gamma - beta_0) M``: occupancy out of unknown space is born mostly
 static (``beta_0 = unknown_birth_dynamic_fraction``) unless there is *motion evidence* M near the
 cell: conflict between prediction and measurement (``S_p m_F + F_p m_O``, an object left or
-arrived) within ``motion_radius_m``, lately (`motion_evidence`). The inside of a receding car,
+arrived; arrivals only in cells with a return) within ``motion_radius_m``, lately (`motion_evidence`). The inside of a receding car,
 seen as its rear face moves on, is born dynamic that way; a static object never produces such
 conflict, whatever the ego does, so its newly seen parts are born static. The four still sum to 1.
 The new dynamic mass (the last term of D+) is explained by the persistent particles in proportion
@@ -321,7 +321,11 @@ def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, p
     (weaker conflict is the noise of object edges), saturates at ``motion_conflict_high`` and is
     remembered with time constant ``motion_memory_s``.
     """
-    conflict = pred.static * evidence.free + pred.free * evidence.occupied
+    # Arrivals count only in cells with a return in them (occupied mass at its maximum): the
+    # range spread of the evidence reaches a cell or so beyond an object's face, where free
+    # evidence from the neighbouring beams flickers with it.
+    hit = evidence.occupied >= params.occupied_mass
+    conflict = pred.static * evidence.free + jnp.where(hit, pred.free * evidence.occupied, 0.0)
     near = _neighbourhood(_block_max(conflict, params), jax.lax.max, -jnp.inf)
     low, high = params.motion_conflict_low, params.motion_conflict_high
     now = jnp.clip((near - low) / (high - low), 0.0, 1.0)
@@ -369,7 +373,7 @@ def update(pred: Prediction, evidence: Evidence, motion, params: FilterParams) -
     )
 
 
-def systematic_indices(weights, num_samples: int, u0):
+def systematic_indices(weights, num_samples: int, u0, *, with_counts: bool = False):
     """Systematic resampling: which of M weighted items each of ``num_samples`` draws copies.
 
     Item j is drawn for the sample positions ``(k + u0) / n`` that fall in
@@ -381,20 +385,25 @@ def systematic_indices(weights, num_samples: int, u0):
       weights: ``(M,)`` non-negative weights (all zero is allowed: every index is then 0).
       num_samples: n, static.
       u0: scalar in [0, 1).
+      with_counts: also return how many draws each item got.
     Returns:
-      ``(n,)`` int32 indices, non-decreasing.
+      ``(n,)`` int32 indices, non-decreasing (and, ``with_counts``, ``(M,)`` int32 counts).
     """
-    cumulative = jnp.cumsum(weights)
+    # Prefix scans as associative (tree) scans: XLA's CPU cumsum / cummax (a reduce_window over
+    # the whole array) took 2.5-4.3 ms each here at 2^18 on a 2-core CPU, the tree scans 1.3-1.7.
+    cumulative = jax.lax.associative_scan(jnp.add, weights)
     total = cumulative[-1]
     c = jnp.where(cumulative >= total, 1.0, cumulative / jnp.maximum(total, _TINY))
     c_prev = jnp.concatenate([jnp.zeros((1,), c.dtype), c[:-1]])
     first = jnp.ceil(c_prev * num_samples - u0).astype(jnp.int32)
     end = jnp.ceil(c * num_samples - u0).astype(jnp.int32)
+    counts = jnp.maximum(end - first, 0)
     first = jnp.where(end > first, first, num_samples)  # items drawn zero times write nothing
     owner = jnp.zeros((num_samples,), jnp.int32).at[first].max(
         jnp.arange(weights.shape[0], dtype=jnp.int32), mode="drop"
     )
-    return jax.lax.cummax(owner)
+    indices = jax.lax.associative_scan(jnp.maximum, owner)
+    return (indices, counts) if with_counts else indices
 
 
 def local_mean_velocity(particles: Particles, cell, params: FilterParams):
@@ -425,8 +434,9 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
     """
     grid = params.grid
     flat_birth = dynamic_birth.reshape(-1)
-    cell = systematic_indices(flat_birth, params.num_birth_particles, noise.birth_u0)
-    per_cell = jax.ops.segment_sum(jnp.ones_like(cell, jnp.float32), cell, grid.num_cells)
+    # The draw counts come with the systematic sampling itself (no scatter over the cells).
+    cell, per_cell = systematic_indices(flat_birth, params.num_birth_particles, noise.birth_u0, with_counts=True)
+    per_cell = per_cell.astype(jnp.float32)
     total = jnp.sum(flat_birth)
     weight = jnp.where(total > 0, flat_birth[cell] / jnp.maximum(per_cell[cell], 1.0), 0.0)
     center = grid.flat_to_center(cell)

@@ -88,7 +88,7 @@ class FilterParams:
     free_mass_far: float = 0.3
 
     ageing_time_constant_s: float = 2.0
-    velocity_noise_mps_per_sqrt_s: float = 2.0
+    velocity_noise_mps_per_sqrt_s: float = 1.0
     position_noise_m_per_sqrt_s: float = 0.2
     birth_velocity_std_mps: float = 8.0
     max_speed_mps: float = 30.0

@@ -126,6 +126,21 @@ def azimuth_bin(dx, dy, num_bins: int, xp=jnp):
     return xp.clip(b, 0, num_bins - 1)
 
 
+def neighbourhood_min(values):
+    """``(H, W)`` minimum over each cell's 3 x 3 neighbourhood (outside the grid ignored).
+
+    Nine shifted slices of a padded copy, which XLA fuses into one pass; its CPU
+    ``reduce_window`` took ~2 ms for this on 600 x 600 cells, the slices ~0.7 ms.
+    """
+    rows, cols = values.shape
+    padded = jnp.pad(values, 1, constant_values=jnp.inf)
+    out = values
+    for di in range(3):
+        for dj in range(3):
+            out = jnp.minimum(out, padded[di:di + rows, dj:dj + cols])
+    return out
+
+
 def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     """Occupancy evidence of one scan.
 
@@ -180,7 +195,7 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     # partly covers is hit in some scans and not in others as the ego moves, and calling it
     # free in between would make a static edge flicker like a moving one. (Cells in front of
     # a hit, nearer the sensor, stay free: that is where a receding object's face just was.)
-    near_hit_range = jax.lax.reduce_window(hit_range, inf, jax.lax.min, (3, 3), (1, 1), "SAME")
+    near_hit_range = neighbourhood_min(hit_range)
     beside_hit = near_hit_range < cell_range + 0.5 * grid.resolution_m
     free = jnp.where(beside_hit, 0.0, jnp.minimum(free, 1.0 - occupied))
 
