@@ -69,7 +69,7 @@ import jax.numpy as jnp
 
 from dogm_jax.checks import check_shape
 from dogm_jax.filter.params import FilterParams
-from dogm_jax.filter.sensor import Evidence, SensorDiagnostics, inverse_sensor_model
+from dogm_jax.filter.sensor import Evidence, SensorDiagnostics, inverse_sensor_model, neighbourhood_min
 
 _TINY = 1e-12
 
@@ -324,8 +324,13 @@ def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, p
     # Arrivals count only in cells with a return in them (occupied mass at its maximum): the
     # range spread of the evidence reaches a cell or so beyond an object's face, where free
     # evidence from the neighbouring beams flickers with it.
+    # Departures count only where no return is within a cell: an object seen from a changing
+    # angle (the ego driving past it) has its edge cells called free now and then, while the
+    # object is still there beside them; a vehicle that left is a cell or more away by now.
     hit = evidence.occupied >= params.occupied_mass
-    conflict = pred.static * evidence.free + jnp.where(hit, pred.free * evidence.occupied, 0.0)
+    hit_nearby = neighbourhood_min(jnp.where(hit, 0.0, 1.0)) < 0.5
+    conflict = (jnp.where(hit_nearby, 0.0, pred.static * evidence.free)
+                + jnp.where(hit, pred.free * evidence.occupied, 0.0))
     near = _neighbourhood(_block_max(conflict, params), jax.lax.max, -jnp.inf)
     low, high = params.motion_conflict_low, params.motion_conflict_high
     now = jnp.clip((near - low) / (high - low), 0.0, 1.0)

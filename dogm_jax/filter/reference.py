@@ -156,7 +156,9 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     vacated = np.minimum(vacated, unknown)
 
     # --- motion evidence ---
-    conflict = static * m_free + np.where(m_occ >= f32(params.occupied_mass), free * m_occ, f32(0))
+    hit = m_occ >= f32(params.occupied_mass)
+    hit_nearby = _window(hit.astype(f32), 1, np.max) > 0.5
+    conflict = np.where(hit_nearby, f32(0), static * m_free) + np.where(hit, free * m_occ, f32(0))
     low, high = f32(params.motion_conflict_low), f32(params.motion_conflict_high)
     b, hc, wc = _blocks(params)
     padded = np.pad(conflict, ((0, hc * b - grid.rows), (0, wc * b - grid.cols)))

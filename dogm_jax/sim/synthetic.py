@@ -160,7 +160,7 @@ def approach_scene(ego_speed_mps: float = 5.0, duration_s: float = 4.0, crossing
     and the end of the far wall; the parked car's roof and the pole are first seen at close
     range. Positions scale with the distance the ego covers (``ego_speed_mps * duration_s``); the
     ego stops 12 m before the wall at the end. The crossing car passes 6 m in front of the ego's
-    final position, from left to right.
+    final position, from left to right, into a side street (a gap in the side wall).
     """
     travel = ego_speed_mps * duration_s
     boxes, velocities = [], []
@@ -171,14 +171,17 @@ def approach_scene(ego_speed_mps: float = 5.0, duration_s: float = 4.0, crossing
         return len(boxes) - 1
 
     wall = add(travel + 12.3, 0.0, 0.0, 0.6, 24.0, 3.0)
-    side_wall = add(0.5 * (travel + 12.0), -9.3, 0.0, travel + 12.0, 0.6, 3.0)
+    # The side wall has a 6 m gap (a side street) where the crossing car leaves the road.
+    gap_start, gap_end = travel + 3.0, travel + 9.0
+    side_wall = add(0.5 * gap_start, -9.3, 0.0, gap_start, 0.6, 3.0)
+    side_wall_end = add(0.5 * (gap_end + travel + 12.0), -9.3, 0.0, travel + 12.0 - gap_end, 0.6, 3.0)
     parked = add(0.5 * travel + 8.0, 3.4, 0.0, 4.5, 1.9, 1.5)
     pole = add(0.4 * travel + 10.0, -3.0, 0.0, 0.3, 0.3, 4.0)
     occluder = add(0.3 * travel + 9.0, -5.8, 0.0, 2.0, 2.0, 2.5)
     crossing = add(travel + 6.0, crossing_speed_mps * duration_s * 0.5, -np.pi / 2, 4.5, 1.9, 1.6, 0.0, -crossing_speed_mps)
     world = BoxWorld(np.asarray(boxes, np.float32), np.asarray(velocities, np.float32))
     return CheckScene(world, (ego_speed_mps, 0.0), int(round(duration_s * 10)) + 1,
-                      (wall, side_wall, parked, pole, occluder), (crossing,), (parked,))
+                      (wall, side_wall, side_wall_end, parked, pole, occluder), (crossing,), (parked,))
 
 
 def vehicle_scene(kind: str, speed_mps: float, ego_speed_mps: float = 0.0, duration_s: float = 3.0) -> CheckScene:
