@@ -153,7 +153,7 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
     parked = float(np.nanmin(result.parked_static_share_1s))
     print(f"ego {ego_speed} m/s: static-object cells with D > 0.5, worst frame {worst:.3f}; parked car cells observed "
           f">= 1 s static-dominant {parked:.2f}; free-dominant cells measured occupied {result.free_inside_measured.max():.0f}")
-    assert worst < 0.02  # 0.010 / 0.014 measured (0.043 / 0.026 before the vacancy check and motion evidence)
+    assert worst < 0.02  # 0.003 / 0.014 measured (0.043 / 0.026 before the vacancy check and motion evidence)
     assert parked >= 0.95
     assert result.free_inside_measured.max() == 0
 
