@@ -47,7 +47,6 @@ class FrameCheck(NamedTuple):
     velocity_spread: np.ndarray  # D-weighted mean of the per-cell sqrt(var_x + var_y)
 
 
-_step = jax.jit(dogm.step)
 _evidence = jax.jit(inverse_sensor_model)
 _velocity = jax.jit(dogm.velocity_field)
 
@@ -66,7 +65,7 @@ def check_scene(params: FilterParams, scene: synthetic.CheckScene, *, lidar: Lid
     rows = {name: [] for name in FrameCheck._fields}
     for t in range(scene.num_frames):
         args = (seq.points[t], seq.mask[t], seq.sensor_poses[t])
-        state, _ = _step(state, *args, seq.dts[t], params, keys[t])
+        state, _ = dogm.step(state, *args, seq.dts[t], params, keys[t])
         evidence, _ = _evidence(*args, params)
         static, dynamic, free = (np.asarray(a) for a in (state.static, state.dynamic, state.free))
         occupied = static + dynamic

@@ -206,7 +206,6 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
     grid = params.grid
     keep = jnp.exp(-dt / params.ageing_time_constant_s)
     p = state.particles
-    source_cell, _ = grid.flat_index(jnp.stack([p.x, p.y], -1))
     sig_v = params.velocity_noise_mps_per_sqrt_s * jnp.sqrt(dt)
     sig_p = params.position_noise_m_per_sqrt_s * jnp.sqrt(dt)
     vx = p.vx + sig_v * noise.velocity[:, 0]
@@ -234,6 +233,7 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
         # mass stays in its cell (as vacated mass, re-observed as static in `update`). Only a
         # clear vacancy counts (more than ``vacancy_threshold`` of the cell's mass gone): the
         # cells inside a moving car exchange particles, and their sampling noise is no evidence.
+        source_cell, _ = grid.flat_index(jnp.stack([p.x, p.y], -1))
         arrived = jnp.minimum(jax.ops.segment_sum(weight, cell, grid.num_cells).reshape(grid.shape), 1.0)
         contradiction = params.vacancy_check * occupied_evidence * _clear_vacancy(previous_dynamic, arrived, params)
         weight = weight * (1.0 - contradiction.reshape(-1)[source_cell])
@@ -348,11 +348,9 @@ def update(pred: Prediction, evidence: Evidence, motion, params: FilterParams) -
     """Combine the prediction with the measurement masses (see the module docstring)."""
     m_occ, m_free = evidence.occupied, evidence.free
     m_unknown = jnp.clip(1.0 - m_occ - m_free, 0.0, 1.0)
-    # New occupancy is split static:dynamic by what the cell itself holds, with a prior mass
-    # kappa of ratio beta_0 (out of unknown: mostly static) or gamma_0 (out of predicted free
-    # space: mostly dynamic, the signature of a moving object). Static mass still in the cell
-    # explains reappearing occupancy (a static edge that flickered free for one scan); particles
-    # that moved in explain it as dynamic.
+    # New occupancy out of predicted free space is born dynamic in share gamma (the signature of
+    # a moving object); out of unknown space in share beta, from beta_0 (mostly static) up to
+    # gamma where there is recent motion evidence nearby (`motion_evidence`).
     beta0, gamma = params.unknown_birth_dynamic_fraction, params.appearance_dynamic_fraction
     beta = beta0 + (gamma - beta0) * blocks_to_cells(motion, params)
     norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from dogm_jax.filter import sensor
-from dogm_jax.filter.dogm import FilterState, Particles, StepNoise
+from dogm_jax.filter.dogm import FilterState, Particles, StepNoise, block_index, motion_blocks
 from dogm_jax.filter.params import FilterParams
 
 f32 = np.float32
@@ -84,19 +84,6 @@ def _window(values, radius, reduce):
     return reduce(windows, axis=(-2, -1)).astype(values.dtype)
 
 
-def _blocks(params: FilterParams):
-    """``(b, Hc, Wc)`` as `dogm.motion_blocks`."""
-    b = max(int(round(params.motion_radius_m / params.grid.resolution_m)), 1)
-    rows, cols = params.grid.shape
-    return b, -(-rows // b), -(-cols // b)
-
-
-def _block_of(cell, params: FilterParams):
-    b, _, wc = _blocks(params)
-    cols = params.grid.cols
-    return (cell // cols // b) * wc + (cell % cols) // b
-
-
 def systematic_indices(weights, num_samples, u0):
     """Item j is copied ``count_j`` times, ``count_j = #{k : (k + u0) / n in [c_{j-1}, c_j)}``."""
     cumulative = np.cumsum(np.asarray(weights, f32), dtype=f32)
@@ -160,7 +147,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     hit_nearby = _window(hit.astype(f32), 1, np.max) > 0.5
     conflict = np.where(hit_nearby, f32(0), static * m_free) + np.where(hit, free * m_occ, f32(0))
     low, high = f32(params.motion_conflict_low), f32(params.motion_conflict_high)
-    b, hc, wc = _blocks(params)
+    b, hc, wc = motion_blocks(params)
     padded = np.pad(conflict, ((0, hc * b - grid.rows), (0, wc * b - grid.cols)))
     now = np.clip((_window(padded.reshape(hc, b, wc, b).max(axis=(1, 3)), 1, np.max) - low) / (high - low), 0, 1)
     motion = np.maximum(state.motion * np.exp(-dt / f32(params.motion_memory_s)), now).astype(f32)
@@ -181,7 +168,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     persistent_weight = weight * (cap * (confirmed + explained_per_mass)).reshape(-1)[cell]
 
     # --- local velocity of the persistent particles (informed birth) ---
-    block = _block_of(cell, params)
+    block = block_index(cell, params)
     sums = np.stack([np.bincount(block, weights=w, minlength=hc * wc) for w in
                      (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0))], -1)
     sums = _window(sums.astype(f32).reshape(hc, wc, 3), 1, np.sum)
@@ -198,7 +185,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     born_x = center[:, 0] + (f32(0.5) - noise.birth_offset[:, 0]) * f32(grid.resolution_m)
     born_y = center[:, 1] + (f32(0.5) - noise.birth_offset[:, 1]) * f32(grid.resolution_m)
     v = noise.birth_velocity * f32(params.birth_velocity_std_mps)
-    born_block = _block_of(born_cell, params)
+    born_block = block_index(born_cell, params)
     informed = (np.arange(len(born_cell)) % 2 == 1) & (near_mass.reshape(-1)[born_block] > params.informed_birth_min_mass)
     v_near = near_velocity.reshape(-1, 2)[born_block] + noise.birth_velocity * f32(params.informed_birth_std_mps)
     v = np.where(informed[:, None], v_near, v)
