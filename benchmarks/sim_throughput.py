@@ -1,14 +1,15 @@
 """Throughput of the simulator: sweeps per second, and where the time goes, per scene type.
 
 For each scene type, ``--scenes`` scenes of ``--duration`` seconds at 10 Hz are simulated with
-the default nuScenes-like lidar (32 x 1084 beams). Time is split into: traffic (highway-env
-stepping, per frame), world (static world + map, once per scene), annotations (assembling the
+the default nuScenes-like lidar (32 x 1084 beams), highway-env's scene types and SUMO's. Time
+is split into: traffic (highway-env stepping, or SUMO's network build, warm-up and stepping with
+the state reads, per recorded frame), world (static world + map, once per scene), annotations (assembling the
 frame's boxes and objects) and ray casting (the jitted sweep, including the host <-> device
 copies). The caster compiles once per object-count bucket (powers of two); all buckets are
 compiled before timing and the compile time is reported separately. Sweeps per second =
 frames / (traffic + world + annotations + casting), i.e. what building a dataset sees.
 
-    python -m benchmarks.sim_throughput            # 2 scenes x 20 s per type (~2 minutes)
+    python -m benchmarks.sim_throughput            # 2 scenes x 20 s per type (~4 minutes)
     python -m benchmarks.sim_throughput --quick    # 1 scene x 5 s per type
 """
 
@@ -21,11 +22,10 @@ import time
 import jax
 import numpy as np
 
-from dogm_jax.sim import traffic as traffic_lib
 from dogm_jax.sim import world as world_lib
 from dogm_jax.sim.lidar import LidarSpec, cast_scan
-from dogm_jax.sim.scene import SimConfig, SimScene, draw_recipe
-from dogm_jax.sim.traffic import SCENE_TYPES
+from dogm_jax.sim.scene import SimConfig, SimScene, draw_recipe, simulate_any_traffic
+from dogm_jax.sim.traffic import ALL_SCENE_TYPES
 
 
 def timed(fn, *args):
@@ -47,8 +47,8 @@ def compile_buckets(lidar) -> float:
 
 def bench_scene(config: SimConfig, seed: int):
     recipe = draw_recipe(config, seed)
-    traffic, t_traffic = timed(traffic_lib.simulate_traffic, recipe.traffic)
-    world, t_world = timed(world_lib.build_world, traffic.lanes, recipe.world, np.random.default_rng(seed))
+    traffic, t_traffic = timed(simulate_any_traffic, recipe.traffic)
+    world, t_world = timed(world_lib.build_world, traffic.lanes, recipe.world, np.random.default_rng(seed), traffic.junctions)
     sim = SimScene(f"bench-{seed}", recipe, traffic, world, config.lidar, seed)
     frame_times, annotation_times, objects = [], [], []
     for i in range(len(traffic.times)):
@@ -76,7 +76,7 @@ def main():
     print("|---|---:|---:|---:|---:|---:|---:|")
     compile_s = compile_buckets(LidarSpec())
     totals = []
-    for scene_type in SCENE_TYPES:
+    for scene_type in ALL_SCENE_TYPES:
         config = SimConfig(scene_types=(scene_type,), duration_s=duration)
         rows = [bench_scene(config, 1000 + s) for s in range(scenes)]
         frames = sum(r[5] for r in rows)

@@ -29,7 +29,7 @@ from dogm_jax import geometry, viz  # noqa: E402
 from dogm_jax.data import raster  # noqa: E402
 from dogm_jax.data.frames import boxes_to_frame, filter_input, world_to_frame  # noqa: E402
 from dogm_jax.sim.scene import SimSource  # noqa: E402
-from dogm_jax.sim.traffic import SCENE_TYPES  # noqa: E402
+from dogm_jax.sim.traffic import ALL_SCENE_TYPES  # noqa: E402
 from dogm_jax.train import step as steps  # noqa: E402
 from dogm_jax.train.loop import make_tx, restore_trained  # noqa: E402
 from dogm_jax.train.online import OnlineForecaster  # noqa: E402
@@ -45,7 +45,7 @@ def latency_report(seconds: list[float], compile_s: float) -> str:
 def main(argv=None):
     p = common.parser("experiments.online_demo", __doc__)
     p.add_argument("--workdir", default=None, help="a trained model of the config (default: untrained weights)")
-    p.add_argument("--scene-type", default="urban", choices=sorted(SCENE_TYPES))
+    p.add_argument("--scene-type", default="urban", choices=ALL_SCENE_TYPES)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--out", default="out/online")

@@ -26,7 +26,7 @@ from dogm_jax import geometry, viz
 from dogm_jax.data.frames import boxes_to_frame, filter_input, points_to_frame, world_to_frame
 from dogm_jax.filter import FilterParams, dominance_counts, init, run, velocity_field
 from dogm_jax.sim.scene import SimConfig, SimSource
-from dogm_jax.sim.traffic import SCENE_TYPES
+from dogm_jax.sim.traffic import ALL_SCENE_TYPES
 
 
 def classification_report(params, final, last_frame, to_grid) -> list[str]:
@@ -58,7 +58,7 @@ def classification_report(params, final, last_frame, to_grid) -> list[str]:
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m experiments.sim_demo", description=__doc__.replace("``", ""),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scene-type", default="urban", choices=sorted(SCENE_TYPES))
+    parser.add_argument("--scene-type", default="urban", choices=ALL_SCENE_TYPES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--out", default="out/sim_demo")

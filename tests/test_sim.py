@@ -13,7 +13,7 @@ from dogm_jax.grid import GridSpec
 from dogm_jax.scene import validate_scene
 from dogm_jax.sim.lidar import LidarSpec
 from dogm_jax.sim.scene import SimConfig, SimSource
-from dogm_jax.sim.traffic import SCENE_TYPES
+from dogm_jax.sim.traffic import ALL_SCENE_TYPES
 
 
 def box_corners(box):
@@ -29,8 +29,8 @@ def short_config(scene_type, duration_s=3.0, lidar=FAST_LIDAR):
 
 @pytest.fixture(scope="module")
 def scenes():
-    """One short scene of every type (seed 5)."""
-    return {t: SimSource(1, seed=5, config=short_config(t)).simulate("sim-0000") for t in SCENE_TYPES}
+    """One short scene of every type, highway-env's and SUMO's (seed 5)."""
+    return {t: SimSource(1, seed=5, config=short_config(t)).simulate("sim-0000") for t in ALL_SCENE_TYPES}
 
 
 def convex_overlap(a, b, tolerance=1e-6) -> bool:
@@ -54,11 +54,23 @@ def inside_any(polygons, points) -> np.ndarray:
     return hit
 
 
+def near_any(polygons, points, tolerance) -> np.ndarray:
+    """``(P,)`` bool: the point is inside some polygon or within ``tolerance`` of its boundary."""
+    hit = inside_any(polygons, points)
+    for polygon in polygons:
+        a, b = polygon, np.roll(polygon, -1, axis=0)
+        ab = b - a
+        t = np.clip(np.einsum("pvk,vk->pv", points[:, None] - a[None], ab) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+        nearest = a[None] + t[..., None] * ab[None]
+        hit |= np.linalg.norm(points[:, None] - nearest, axis=-1).min(axis=1) <= tolerance
+    return hit
+
+
 def lane_polygons(sim):
     return [np.concatenate([lane.borders[0], lane.borders[1][::-1]]) for lane in sim.traffic.lanes]
 
 
-@pytest.mark.parametrize("scene_type", list(SCENE_TYPES))
+@pytest.mark.parametrize("scene_type", ALL_SCENE_TYPES)
 def test_scene_is_valid_and_nothing_overlaps_at_spawn(scenes, scene_type):
     sim = scenes[scene_type]
     scene = sim.to_scene()
@@ -86,13 +98,13 @@ def test_scene_is_valid_and_nothing_overlaps_at_spawn(scenes, scene_type):
     close = np.linalg.norm(centres[:, None] - centres[None], axis=-1) < radii[:, None] + radii[None]
     overlaps = [(i, j) for i, j in zip(*np.nonzero(np.triu(close, 1))) if convex_overlap(polygons[i], polygons[j])]
     assert not overlaps, f"{scene_type}: {len(overlaps)} overlapping pairs at spawn, e.g. {overlaps[:3]}"
-    if scene_type in ("urban", "intersection"):
+    if scene_type in ("urban", "intersection", "sumo-grid", "sumo-arterial"):
         assert len(parked) > 0 and (objects.category == "pedestrian").any() and (objects.category == "building").any()
     if scene_type == "urban":  # parked cars along both kerbs, as in the paper's first scene
         ego_frame = np.linalg.inv(frame.ego_pose)
         lateral = (parked[:, :2] @ ego_frame[:2, :2].T + ego_frame[:2, 3])[:, 1]
         assert (lateral > 0).any() and (lateral < 0).any()
-    if scene_type == "highway":
+    if scene_type in ("highway", "sumo-freeway"):
         assert (objects.category == "barrier").any()
 
 
@@ -101,7 +113,7 @@ def world_points(frame):
     return pts @ frame.sensor_pose[:3, :3].T + frame.sensor_pose[:3, 3]
 
 
-@pytest.mark.parametrize("scene_type", ["urban", "highway", "roundabout"])
+@pytest.mark.parametrize("scene_type", ["urban", "highway", "roundabout", "sumo-grid", "sumo-freeway"])
 def test_lidar_returns_match_the_annotations(scenes, scene_type):
     sim = scenes[scene_type]
     frame = sim.frame(10)
@@ -109,8 +121,8 @@ def test_lidar_returns_match_the_annotations(scenes, scene_type):
     above_ground = pts[pts[:, 2] > 0.1]
     # Every return above the ground lies on an annotated vehicle or object (no phantom points).
     polygons = [box_corners(b) for b in frame.vehicles.box] + [fp[:n] for fp, n in zip(frame.objects.footprint, frame.objects.num_vertices)]
-    grown = [p.mean(0) + 1.05 * (p - p.mean(0)) + 0.05 * np.sign(p - p.mean(0)) for p in polygons]
-    assert inside_any(grown, above_ground[:, :2]).all()
+    # Within 0.1 m of one: range noise (0.02 m std) moves a return off a thin barrier by up to ~5 sigma.
+    assert near_any(polygons, above_ground[:, :2], 0.1).all()
     # Each vehicle with a clear line of sight within 30 m has returns on it.
     sensor = frame.sensor_pose[:2, 3]
     others = polygons
@@ -121,7 +133,7 @@ def test_lidar_returns_match_the_annotations(scenes, scene_type):
         blocked = inside_any([p for i, p in enumerate(others) if i != k], sight).any()
         if blocked:
             continue
-        on_box = Path(grown[k]).contains_points(above_ground[:, :2])
+        on_box = near_any([polygons[k]], above_ground[:, :2], 0.1)
         assert on_box.sum() >= 5, f"vehicle {frame.vehicles.instance_id[k]} in clear sight has {on_box.sum()} returns"
 
 

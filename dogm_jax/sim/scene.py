@@ -1,4 +1,4 @@
-"""The simulated data source: highway-env traffic + a static world + a ray-cast lidar.
+"""The simulated data source: traffic (highway-env or SUMO) + a static world + a ray-cast lidar.
 
 `SimSource` implements `dogm_jax.scene.SceneSource`. Scene ``i`` of a source with seed
 ``s`` is drawn from ``SeedSequence([s, i])``: its scene type, traffic density, speeds, parked
@@ -22,31 +22,41 @@ from dogm_jax import geometry
 from dogm_jax.checks import check_fields, instance_of, interval, number, subset_of
 from dogm_jax.scene import Annotations, Frame, Objects, Scene
 from dogm_jax.sim.lidar import LidarSpec, cast_scan
-from dogm_jax.sim.traffic import SCENE_TYPES, URBAN_SCENE_TYPES, TrafficConfig, TrafficRecord, simulate_traffic
+from dogm_jax.sim.sumo import simulate_sumo_traffic
+from dogm_jax.sim.traffic import ALL_SCENE_TYPES, SUMO_SCENE_TYPES, URBAN_SCENE_TYPES, TrafficConfig, TrafficRecord, simulate_traffic
 from dogm_jax.sim.world import World, WorldConfig, build_world
 
 SENSOR_HEIGHT_M = 1.8  # LIDAR_TOP above the ground, at the ego's centre
 MOVING_SPEED_MPS = 0.5  # annotated "moving" above this speed
 ANNOTATION_RANGE_M = 100.0  # vehicles and objects farther from the ego are not annotated
-_MAX_ATTEMPTS = 8  # a scene whose ego crashes is redrawn (deterministically) up to this often
+_MAX_ATTEMPTS = 8  # an unusable scene (the ego crashed, ...) is redrawn (deterministically) up to this often
 
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """The simulated dataset.
 
-    scene_types: which of `SCENE_TYPES` to draw from (uniformly).
+    scene_types: which of `ALL_SCENE_TYPES` to draw from (uniformly): highway-env's `SCENE_TYPES`
+      and SUMO's `SUMO_SCENE_TYPES`.
     duration_s: seconds per scene (nuScenes scenes are ~20 s); frame_interval_s: 0.1 (10 Hz).
-    density_range / speed_factor_range: traffic density and speed multipliers, drawn per scene.
+    density_range / speed_factor_range: traffic density and speed multipliers, drawn per scene
+      (highway-env scenes).
+    sumo_density_range: the SUMO scenes' demand multiplier (1 = free flow, 3-4 = congestion), drawn per scene.
+    sumo_parking_range: parking probability of the SUMO scenes' urban streets, drawn per scene
+      (lower than highway-env's: the SUMO world is tuned to recorded traffic, mostly moving).
+    The default world is the four SUMO network types (how it was chosen: the README's traffic
+    statistics); highway-env's six scene types stay available (`SCENE_TYPES`).
     parking_range: probability that a parking slot is taken, drawn per scene.
     pedestrians_per_100m_range, clutter_range: drawn per scene.
     lidar: the sensor (`LidarSpec`, nuScenes-like by default).
     """
 
-    scene_types: tuple[str, ...] = tuple(SCENE_TYPES)
+    scene_types: tuple[str, ...] = SUMO_SCENE_TYPES
     duration_s: float = 20.0
     frame_interval_s: float = 0.1
     density_range: tuple[float, float] = (0.8, 1.8)
+    sumo_density_range: tuple[float, float] = (0.5, 3.0)
+    sumo_parking_range: tuple[float, float] = (0.1, 0.5)
     speed_factor_range: tuple[float, float] = (0.8, 1.1)
     parking_range: tuple[float, float] = (0.3, 0.9)
     pedestrians_per_100m_range: tuple[float, float] = (0.5, 4.0)
@@ -60,8 +70,9 @@ class SimConfig:
 
     def __post_init__(self):
         # The ranges are those the drawn TrafficConfig / WorldConfig accept.
-        check_fields(self, {"scene_types": subset_of(SCENE_TYPES), "duration_s": number(0, lo_open=True),
-                            "frame_interval_s": number(0, lo_open=True), "density_range": interval(0.25, 4.0),
+        check_fields(self, {"scene_types": subset_of(ALL_SCENE_TYPES), "duration_s": number(0, lo_open=True),
+                            "frame_interval_s": number(0, lo_open=True), "density_range": interval(0.25, 4.0), "sumo_density_range": interval(0.25, 4.0),
+                            "sumo_parking_range": interval(0.0, 1.0),
                             "speed_factor_range": interval(0.2, 2.0), "parking_range": interval(0.0, 1.0),
                             "pedestrians_per_100m_range": interval(0.0), "clutter_range": interval(0.0),
                             "lidar": instance_of(LidarSpec)})
@@ -84,14 +95,20 @@ def draw_recipe(config: SimConfig, seed: int, attempt: int = 0) -> SceneRecipe:
     urban = scene_type in URBAN_SCENE_TYPES
     speed = rng.uniform(*config.speed_factor_range)
     density = rng.uniform(*config.density_range)
+    if scene_type in SUMO_SCENE_TYPES:
+        # A separate draw, so adding the field left the highway-env scenes' recipes unchanged.
+        density = float(np.random.default_rng(np.random.SeedSequence([seed, 29])).uniform(*config.sumo_density_range))
     traffic = TrafficConfig(
         scene_type=scene_type, duration_s=config.duration_s, frame_interval_s=config.frame_interval_s,
         speed_factor=speed, density=density, truck_fraction=0.05 if urban else 0.12,
         seed=int(np.random.SeedSequence([seed, 13, attempt]).generate_state(1)[0] % (2**31)),
     )
+    parking = rng.uniform(*config.parking_range)
+    if scene_type in SUMO_SCENE_TYPES:
+        parking = float(np.random.default_rng(np.random.SeedSequence([seed, 31])).uniform(*config.sumo_parking_range))
     world = WorldConfig(
         urban=urban,
-        parking_probability=rng.uniform(*config.parking_range),
+        parking_probability=parking,
         pedestrians_per_100m=rng.uniform(*config.pedestrians_per_100m_range) if urban else 0.0,
         clutter=rng.uniform(*config.clutter_range),
         building_probability=rng.uniform(0.6, 0.95),
@@ -184,16 +201,23 @@ class SimScene:
         return Scene(self.name, _LazyFrames(self), self.world.map, self.recipe.traffic.frame_interval_s)
 
 
+def simulate_any_traffic(config: TrafficConfig) -> TrafficRecord:
+    """The traffic of one scene from its engine: SUMO for `SUMO_SCENE_TYPES`, else highway-env."""
+    if config.scene_type in SUMO_SCENE_TYPES:
+        return simulate_sumo_traffic(config, config.scene_type.removeprefix("sumo-"))[0]
+    return simulate_traffic(config)
+
+
 def simulate_scene(config: SimConfig, seed: int, name: str | None = None) -> SimScene:
-    """Draw, simulate and build one scene from ``seed`` (redrawing traffic if the ego crashes)."""
+    """Draw, simulate and build one scene from ``seed`` (redrawing the traffic while it is unusable)."""
     for attempt in range(_MAX_ATTEMPTS):
         recipe = draw_recipe(config, seed, attempt)
-        traffic = simulate_traffic(recipe.traffic)
-        if not traffic.ego_crashed:
+        traffic = simulate_any_traffic(recipe.traffic)
+        if not traffic.unusable:
             break
     else:
-        raise RuntimeError(f"scene seed {seed}: the ego crashed in all {_MAX_ATTEMPTS} traffic draws")
-    world = build_world(traffic.lanes, recipe.world, np.random.default_rng(np.random.SeedSequence([seed, 17])))
+        raise RuntimeError(f"scene seed {seed}: the traffic was unusable (ego crashed, stuck or out of road) in all {_MAX_ATTEMPTS} draws")
+    world = build_world(traffic.lanes, recipe.world, np.random.default_rng(np.random.SeedSequence([seed, 17])), traffic.junctions)
     return SimScene(name or f"sim-{seed}", recipe, traffic, world, config.lidar, seed)
 
 

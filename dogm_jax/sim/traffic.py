@@ -30,21 +30,26 @@ SCENE_TYPES = {
     "merge": ("merge-v0", {}),
     "exit": ("exit-v0", {"lanes_count": 3, "vehicles_count": 20}),
 }
+# Scene types of the SUMO engine (`dogm_jax.sim.sumo`): "sumo-" + its network type.
+SUMO_SCENE_TYPES = ("sumo-freeway", "sumo-grid", "sumo-arterial", "sumo-roundabout")
+ALL_SCENE_TYPES = (*SCENE_TYPES, *SUMO_SCENE_TYPES)
 # Scene types whose roads are urban streets: parked cars, sidewalks, pedestrians, buildings.
-URBAN_SCENE_TYPES = ("urban", "intersection", "roundabout")
+URBAN_SCENE_TYPES = ("urban", "intersection", "roundabout", "sumo-grid", "sumo-arterial", "sumo-roundabout")
 
 
 @dataclasses.dataclass(frozen=True)
 class TrafficConfig:
     """How one traffic scene is simulated.
 
-    scene_type: a key of `SCENE_TYPES`.
+    scene_type: a key of `SCENE_TYPES` (highway-env) or one of `SUMO_SCENE_TYPES`.
     duration_s: recorded length; num_frames = round(duration_s / frame_interval_s) + 1.
     frame_interval_s: time between recorded frames (0.1 s = 10 Hz, as nuScenes sweeps are used).
-    substeps: simulation steps per frame (IDM at 20 Hz is smoother and crashes less than at 10).
+    substeps: simulation steps per frame (IDM at 20 Hz is smoother and crashes less than at 10;
+      SUMO's step length is frame_interval_s / substeps).
     speed_factor: multiplies every vehicle's initial and desired speed.
     density: traffic density multiplier (highway / exit: vehicles per lane length; intersection:
       spawn rate; urban: inverse of the gaps between vehicles); 1 is highway-env's default.
+      SUMO: the arrival rate at every entry (1 = free flow; 3-4 = near and beyond capacity).
     truck_fraction: share of the other vehicles that are trucks (longer, wider, taller).
     seed: seeds highway-env and the vehicle sizes.
     """
@@ -60,7 +65,7 @@ class TrafficConfig:
 
     def __post_init__(self):
         check_fields(self, {
-            "scene_type": one_of(*SCENE_TYPES), "duration_s": number(0, lo_open=True), "frame_interval_s": number(0, lo_open=True),
+            "scene_type": one_of(*ALL_SCENE_TYPES), "duration_s": number(0, lo_open=True), "frame_interval_s": number(0, lo_open=True),
             "substeps": integer(1), "speed_factor": number(0.2, 2.0), "density": number(0.25, 4.0),
             "truck_fraction": number(0, 1), "seed": integer(0)})
 
@@ -96,7 +101,10 @@ class TrafficRecord:
     category: ``(N,)`` str ("car" / "truck").
     present: ``(T, N)`` bool; box: ``(T, N, 6)`` (zeros where absent); speed: ``(T, N)``.
     lanes: the lane geometry within ``region_margin_m`` of the ego's path.
-    ego_crashed: whether the ego collided (such scenes are resimulated by the world builder).
+    unusable: the ego collided (SUMO: or was teleported, could not enter the network or reached
+      the end of its route early); such scenes are redrawn by `dogm_jax.sim.scene.simulate_scene`.
+    junctions: polygons ``(J_k, 2)`` of the junction areas (drivable, between lanes); the SUMO
+      source fills them, highway-env's lanes cover its junctions.
     """
 
     times: np.ndarray
@@ -108,7 +116,8 @@ class TrafficRecord:
     box: np.ndarray
     speed: np.ndarray
     lanes: tuple[LaneGeometry, ...]
-    ego_crashed: bool
+    unusable: bool
+    junctions: tuple[np.ndarray, ...] = ()
 
 
 def _vehicle_classes() -> list[type]:
@@ -247,7 +256,7 @@ def true_runs(flags, min_length: int = 2) -> list[slice]:
     return runs
 
 
-def _clip_lane(lane: LaneGeometry, lo, hi) -> list[LaneGeometry]:
+def clip_lane(lane: LaneGeometry, lo, hi) -> list[LaneGeometry]:
     """The runs of a lane's samples inside the box [lo, hi] (each with >= 2 samples)."""
     inside = np.all((lane.center >= lo) & (lane.center <= hi), axis=-1)
     return [LaneGeometry(lane.center[run], lane.heading[run], lane.width[run], lane.borders[:, run], lane.border_types)
@@ -350,7 +359,7 @@ def _simulate_traffic(config: TrafficConfig, region_margin_m: float, cull_radius
     for start in road.network.graph:
         for end in road.network.graph[start]:
             for lane in road.network.graph[start][end]:
-                lanes.extend(_clip_lane(_sample_lane(lane), lo, hi))
+                lanes.extend(clip_lane(_sample_lane(lane), lo, hi))
     return TrafficRecord(
         times=np.arange(num_frames) * config.frame_interval_s,
         ego_box=ego_box,
@@ -361,5 +370,5 @@ def _simulate_traffic(config: TrafficConfig, region_margin_m: float, cull_radius
         box=box,
         speed=speed,
         lanes=tuple(lanes),
-        ego_crashed=ego_crashed,
+        unusable=ego_crashed,
     )

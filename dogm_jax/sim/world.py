@@ -249,14 +249,19 @@ def _along(edge: _Edge, spacing_fn, rng):
         s += spacing_fn(rng)
 
 
-def build_world(lanes: tuple[LaneGeometry, ...], config: WorldConfig, rng: np.random.Generator) -> World:
-    """Map layers and static world for the given lanes (see the module docstring)."""
+def build_world(lanes: tuple[LaneGeometry, ...], config: WorldConfig, rng: np.random.Generator,
+                junctions: tuple[np.ndarray, ...] = ()) -> World:
+    """Map layers and static world for the given lanes (see the module docstring).
+
+    junctions: polygons ``(J_k, 2)`` of junction areas between the lanes (SUMO's junction shapes):
+    drivable, kept free like lanes, and not a road edge.
+    """
     if not lanes:
         raise ValueError("build_world needs at least one lane near the ego's path")
     all_points = np.concatenate([lane.borders.reshape(-1, 2) for lane in lanes])
     lo, hi = all_points.min(0) - 40.0, all_points.max(0) + 40.0
     lane_raster, drivable, occupied = _Raster(lo, hi), _Raster(lo, hi), _Raster(lo, hi)
-    lane_polygons = [_lane_polygon(lane) for lane in lanes]
+    lane_polygons = [_lane_polygon(lane) for lane in lanes] + [np.asarray(j, np.float64) for j in junctions]
     for polygon in lane_polygons:
         lane_raster.fill(polygon)
         drivable.fill(polygon)
