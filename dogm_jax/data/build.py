@@ -17,7 +17,9 @@ Stored per sequence (``h x w`` = the network grid; see `dogm_jax.data.schema.FIE
 - ``future_dogm`` (5, h, w, 3): the filter's DOGM at t+0.5 ... t+2.5 (OGM baselines' targets);
 - ``drivable`` (h, w) and ``other`` (6, h, w): drivable area; non-vehicle categories at the targets;
 - ``vehicle_*``: per vehicle seen in the input (padded to ``max_vehicles``): instance id, box at
-  each target time (grid frame), present at that time, perceived, dynamic (moving at t).
+  each target time (grid frame), present at that time, perceived, dynamic (moving at t);
+- ``ego_box`` (6, 6): the ego's box at the target times (grid frame); ``at_junction`` (1,): the
+  ego is at a junction at t (`raster.junction_near`) — both for traffic statistics.
 
 Binary rasters are drawn directly at the network grid (cell centres inside the shape); DOGM and
 semantic images are computed on the filter grid and area-resized (`raster.area_resize`).
@@ -336,12 +338,14 @@ def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.ran
     slot = {vid: n for n, vid in enumerate(ids)}
     vehicle_box = np.zeros((config.max_vehicles, config.num_targets, 6), np.float32)
     vehicle_present = np.zeros((config.max_vehicles, config.num_targets), np.uint8)
+    ego_box = np.zeros((config.num_targets, 6), np.float32)
     target_perceived = np.zeros((config.num_targets,) + size, np.uint8)
     target_all = np.zeros((config.num_targets,) + size, np.uint8)
     other = np.zeros((config.num_targets,) + size, np.uint8)
     for j, frame in enumerate(target_frames):
         boxes = boxes_to_frame(to_grid, frame.vehicles.box)
         ego = boxes_to_frame(to_grid, frame.ego_box)
+        ego_box[j] = ego[0]
         keep = np.array([int(v) in perceived_ids for v in frame.vehicles.instance_id], bool)
         target_perceived[j] = geometry.boxes_mask(net, np.concatenate([boxes[keep], ego]))
         target_all[j] = geometry.boxes_mask(net, np.concatenate([boxes, ego]))
@@ -372,6 +376,8 @@ def build_window(scene: Scene, first: int, config: BuildConfig, key, rng: np.ran
         "vehicle_present": vehicle_present,
         "vehicle_perceived": flags("perceived"),
         "vehicle_dynamic": flags("moving"),
+        "ego_box": ego_box,
+        "at_junction": np.array([raster.junction_near(scene.map, target_frames[0].ego_box[:2])], np.uint8),
     }
     return sample, stats
 

@@ -273,6 +273,8 @@ def decode(raw: dict[str, np.ndarray], semantic_source: str = "annotations", tar
         "vehicle_present": raw["vehicle_present"],
         "vehicle_perceived": raw["vehicle_perceived"],
         "vehicle_dynamic": raw["vehicle_dynamic"],
+        "ego_box": raw["ego_box"],
+        "at_junction": raw["at_junction"],
     }
 
 

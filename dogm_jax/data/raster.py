@@ -56,6 +56,37 @@ def map_raster(grid: GridSpec, vector_map: VectorMap, world_to_grid, line_width_
     return raster
 
 
+def junction_near(vector_map: VectorMap, xy, radius_m: float = 20.0, contact_m: float = 1.0,
+                  min_angle_deg: float = 30.0) -> bool:
+    """Whether lanes of crossing directions meet within ``radius_m`` of the point ``xy`` ``(2,)``.
+
+    A junction is where the centre lines of two different lanes cross: they come within
+    ``contact_m`` of each other away from their ends (>= 2 samples in), with headings
+    ``min_angle_deg`` to ``180 - min_angle_deg`` apart: crossing and turning lanes at an
+    intersection, entries of a roundabout. Parallel lanes, oncoming lanes, a lane joining the next
+    at a bend and the shallow merges of freeway ramps do not count. Works on any source's map
+    (lane centre lines with headings sampled about every metre).
+    """
+    xy = np.asarray(xy, np.float64)[:2]
+    points, headings, lane = [], [], []
+    for k, (line, heading) in enumerate(zip(vector_map.lane_centerlines, vector_map.lane_headings)):
+        near = np.linalg.norm(np.asarray(line)[:, :2] - xy, axis=1) <= radius_m
+        sample = np.arange(len(line))
+        near &= np.minimum(sample, len(line) - 1 - sample) >= 2
+        if near.any():
+            points.append(np.asarray(line)[near, :2])
+            headings.append(np.asarray(heading)[near])
+            lane.append(np.full(int(near.sum()), k))
+    if len(points) < 2:
+        return False
+    points, headings, lane = np.concatenate(points), np.concatenate(headings), np.concatenate(lane)
+    close = np.linalg.norm(points[:, None] - points[None], axis=-1) <= contact_m
+    angle = np.abs(np.angle(np.exp(1j * (headings[:, None] - headings[None]))))
+    lo = np.radians(min_angle_deg)
+    crossing = close & (lane[:, None] != lane[None]) & (angle >= lo) & (angle <= np.pi - lo)
+    return bool(crossing.any())
+
+
 def _near_grid(grid: GridSpec, points, margin) -> bool:
     return bool(np.any((points[:, 0] > grid.x_min_m - margin) & (points[:, 0] < grid.x_max_m + margin)
                        & (points[:, 1] > grid.y_min_m - margin) & (points[:, 1] < grid.y_max_m + margin)))

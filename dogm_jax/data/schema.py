@@ -15,7 +15,7 @@ import re
 
 from dogm_jax.errors import DogmError
 
-SCHEMA_VERSION = 2  # 2: shards record the digest of the config that built them
+SCHEMA_VERSION = 3  # 2: shards record the digest of the config that built them; 3: ego_box, at_junction
 
 # name -> (dtype, encoding). Probabilities are stored as uint8 round(p * 255); binary masks as uint8 0/1.
 FIELDS = {
@@ -32,6 +32,8 @@ FIELDS = {
     "vehicle_present": ("uint8", "0/1 per target time"),
     "vehicle_perceived": ("uint8", "0/1"),
     "vehicle_dynamic": ("uint8", "0/1 moving at the present frame"),
+    "ego_box": ("float32", "(cx, cy, yaw, length, width, height) grid frame per target time"),
+    "at_junction": ("uint8", "0/1 lanes of crossing directions near the ego at the present frame"),
 }
 # Split names a manifest may use (nothing that reaches outside the dataset folder); shard names
 # must be shard-00000, shard-00001, ... in order.
@@ -74,7 +76,7 @@ def field_shapes(rows: int, cols: int, input_frames: int, num_targets: int, max_
         "dogm": (t, h, w, 3), "semantics": (len(SEMANTIC_SOURCES), t, h, w), "map": (h, w, 3),
         "target_perceived": (n, h, w), "target_all": (n, h, w), "future_dogm": (n - 1, h, w, 3), "drivable": (h, w),
         "other": (n, h, w), "vehicle_id": (v,), "vehicle_box": (v, n, 6), "vehicle_present": (v, n),
-        "vehicle_perceived": (v,), "vehicle_dynamic": (v,),
+        "vehicle_perceived": (v,), "vehicle_dynamic": (v,), "ego_box": (n, 6), "at_junction": (1,),
     }
 
 
