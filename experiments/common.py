@@ -193,8 +193,9 @@ class Trained:
         return f"{self.workdir}/checkpoints (step {self.step})"
 
 
-def train_or_restore(setup: Setup, name: str, log=print) -> Trained:
-    """Train variant ``name`` once (resumable), then restore its best checkpoint."""
+def train_or_restore(setup: Setup, name: str, log=print, which: str = "best") -> Trained:
+    """Train variant ``name`` once (resumable), then restore its ``best`` (lowest validation loss)
+    or ``latest`` checkpoint."""
     config = variant(setup, name)
     workdir = setup.out / "models" / name
     marker = workdir / "trained.json"
@@ -209,7 +210,7 @@ def train_or_restore(setup: Setup, name: str, log=print) -> Trained:
         marker.write_text(json.dumps({"resume_key": config.resume_key(), "status": result["status"],
                                       "step": result["step"], "max_steps": t.max_steps, "max_seconds": t.max_seconds},
                                      indent=1))
-    graphdef, state, _ = restore_trained(config, workdir, "best")
+    graphdef, state, _ = restore_trained(config, workdir, which)
     return Trained(config, workdir, graphdef, state, int(state.step))
 
 

@@ -1,6 +1,7 @@
 """The quick CPU experiment.
 
-Data: 32 simulated scenes of 8 s (2 windows each: 48 train / 16 val sequences), the paper's
+Data: 32 simulated scenes of 8 s (2 windows each: 48 train / 16 val sequences) of the default world (SUMO
+networks; `quick_highway_env.py` is the same on highway-env), the paper's
 60 x 60 m window filtered at 0.2 m, a 64 x 64 network grid; builds in about 3 minutes on a
 2-core CPU. Model: `ForecasterConfig.quick` (~0.5 M parameters). Training: about 10 minutes.
 
