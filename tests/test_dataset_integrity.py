@@ -61,7 +61,7 @@ def edit_manifest(root, change):
 
 
 @pytest.mark.parametrize("damage, message", [
-    (lambda m: m.update(schema_version="1"), r"schema version '1' \(str\), this dogm_jax reads version 2 \(int\)"),
+    (lambda m: m.update(schema_version="1"), r"schema version '1' \(str\), this dogm_jax reads version 3 \(int\)"),
     (lambda m: [], "is not a dataset manifest"),
     (lambda m: m.pop("splits"), "is not a dataset manifest"),
     (lambda m: m["splits"]["train"]["shards"][0].update(name="../../x"), "lists shards \\['../../x'"),
