@@ -21,7 +21,7 @@ def test_every_network_type_builds_with_its_junctions_and_every_entry_reaches_an
         plan = sumo.plan_network(kind, np.random.default_rng(seed))
         folder = tmp_path / f"{kind}-{seed}"
         folder.mkdir()
-        net = sumo._read_net(sumo.build_network(plan, folder))
+        net = sumo.read_network(sumo.build_network(plan, folder))
         reachable = sumo.reachable_exits(net, plan)
         assert all(reachable[entry] for entry in plan.entries), {e: r for e, r in reachable.items() if not r}
         lanes, junctions = sumo.network_geometry(net)

@@ -354,7 +354,8 @@ def _lane_geometry(shape, width: float, index: int, lanes: int, internal: bool) 
     return LaneGeometry(center, heading, np.full(len(center), width), borders, types)
 
 
-def _read_net(net_file):
+def read_network(net_file):
+    """The built network (sumolib's reader, internal junction lanes included)."""
     import sumolib
 
     return sumolib.net.readNet(str(net_file), withInternal=True)
@@ -363,7 +364,6 @@ def _read_net(net_file):
 def reachable_exits(net, plan: NetworkPlan) -> dict[str, tuple[str, ...]]:
     """For each entry of the plan, the exits a vehicle can reach from it (breadth-first over the
     built network's connections; a U-turn back onto the entry's own street does not count)."""
-    exits = set(plan.exits)
     found = {}
     for entry in plan.entries:
         seen, todo = {entry}, [net.getEdge(entry)]
@@ -373,20 +373,22 @@ def reachable_exits(net, plan: NetworkPlan) -> dict[str, tuple[str, ...]]:
                 if nxt.getID() not in seen:
                     seen.add(nxt.getID())
                     todo.append(nxt)
-        found[entry] = tuple(e for e in plan.exits if e in seen and e in exits and e.split("_")[::-1] != entry.split("_"))
+        # Edge ids are "<from node>_<to node>": the reversed id is the same street the other way.
+        found[entry] = tuple(e for e in plan.exits if e in seen and e.split("_")[::-1] != entry.split("_"))
     return found
 
 
 def network_geometry(net) -> tuple[tuple[LaneGeometry, ...], tuple[np.ndarray, ...]]:
     """Lanes (edges' and junctions' internal lanes, sampled every metre) and junction polygons
-    of a network read by `_read_net`."""
+    of a network read by `read_network`."""
     lanes = []
     for edge in net.getEdges(withInternal=True):
         internal = edge.getFunction() == "internal"
         edge_lanes = edge.getLanes()
         for lane in edge_lanes:
             shape = np.asarray(lane.getShape(), np.float64)
-            if len(shape) < 2 or np.linalg.norm(shape[-1] - shape[0]) < 0.5 and len(shape) == 2:
+            # SUMO writes some internal lanes as one segment of a few centimetres: left out.
+            if len(shape) < 2 or (len(shape) == 2 and np.linalg.norm(shape[1] - shape[0]) < 0.5):
                 continue
             lanes.append(_lane_geometry(shape, lane.getWidth(), lane.getIndex(), len(edge_lanes), internal))
     junctions = tuple(np.asarray(node.getShape(), np.float64) for node in net.getNodes() if len(node.getShape()) >= 3)
@@ -493,7 +495,7 @@ def simulate_sumo_traffic(config: TrafficConfig, network: str, region_margin_m: 
     with tempfile.TemporaryDirectory(prefix="dogm-sumo-") as tmp:
         directory = pathlib.Path(tmp)
         net_file = build_network(plan, directory)
-        net = _read_net(net_file)
+        net = read_network(net_file)
         lanes, junctions = network_geometry(net)
         trips = plan_demand(plan, reachable_exits(net, plan), config.density, WARMUP_S + config.duration_s + 30.0, rng)
         routes = directory / "demand.rou.xml"
