@@ -80,7 +80,7 @@ def run(setups: dict[str, common.Setup], seeds, out: pathlib.Path, log=print) ->
 
 
 def write_report(out: pathlib.Path, scores: dict, vals: dict, seeds, train_steps: int | None) -> str:
-    fmt = lambda m, h: f"{m:.3f} ± {h:.3f}" if h == h else f"{m:.3f}"
+    fmt = lambda m, h, sign="": f"{m:{sign}.3f} ± {h:.3f}" if h == h else f"{m:{sign}.3f}"
     names = list(vals)
     lines = [f"### Cross-world: trained on a world's train split ({train_steps} steps), evaluated on each validation split",
              "", f"Mean over seeds {list(seeds)} ± the 95 % t-interval half-width; validation sequences: "
@@ -100,6 +100,15 @@ def write_report(out: pathlib.Path, scores: dict, vals: dict, seeds, train_steps
             if other != train_world and (train_world, train_world) in scores and (train_world, other) in scores:
                 gaps = [np.mean(scores[(train_world, train_world)][key]) - np.mean(scores[(train_world, other)][key]) for key, _ in METRICS]
                 lines.append(f"- trained on {train_world}: own {train_world} minus {other}: " + " / ".join(f"{g:+.3f}" for g in gaps))
+    lines += ["", "On each validation split, the model trained on that world minus the one trained on the other, "
+              "paired by seed (soft-IoU / IoU@0.5 / PR-AUC, mean ± 95 % t half-width):", ""]
+    for eval_world in names:
+        for other in names:
+            if other != eval_world and (eval_world, eval_world) in scores and (other, eval_world) in scores:
+                diffs = [seed_interval(np.subtract(scores[(eval_world, eval_world)][key], scores[(other, eval_world)][key]))
+                         for key, _ in METRICS]
+                lines.append(f"- on {eval_world}: trained on {eval_world} minus trained on {other}: "
+                             + " / ".join(fmt(*d, sign="+") for d in diffs))
     summaries = {n: traffic_statistics(v, dataset_step_s(v)).summary() for n, v in vals.items()}
     lines += ["", "Traffic statistics of the validation splits:", "", markdown_table(summaries)]
     markdown = "\n".join(lines) + "\n"

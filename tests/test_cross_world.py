@@ -108,6 +108,7 @@ def test_traffic_script_and_the_cross_world_study_at_a_tiny_size(tiny_dataset, s
         for eval_world in setups:
             assert f"| {train_world} | {eval_world} | " in markdown
     assert "seeds [3]" in markdown and "trained on sumo: own sumo minus highway-env" in markdown
+    assert "on sumo: trained on sumo minus trained on highway-env" in markdown
     assert "| figure | highway-env | sumo |" in markdown  # the traffic statistics beside it
     with open(tmp_path / "cross" / "cross_world.csv") as f:
         rows = list(csv.DictReader(f))
