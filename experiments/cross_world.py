@@ -57,6 +57,7 @@ def run(setups: dict[str, common.Setup], seeds, out: pathlib.Path, log=print) ->
     for name, setup in setups.items():
         common.ensure_dataset(setup, log)
         vals[name] = SequenceDataset(setup.base.dataset_dir, "val")
+    traffic = {name: traffic_statistics(val, dataset_step_s(val)).summary() for name, val in vals.items()}
     scores = {}  # (train world, eval world) -> metric -> per-seed values
     markdown = ""
     for done, seed in enumerate(seeds):  # seed-major: the report after each seed is balanced
@@ -74,12 +75,12 @@ def run(setups: dict[str, common.Setup], seeds, out: pathlib.Path, log=print) ->
                 for key, _ in METRICS:
                     cell[key].append(row[key])
         steps = {setup.base.train.max_steps for setup in setups.values()}
-        markdown = write_report(out, scores, vals, seeds[: done + 1], steps.pop() if len(steps) == 1 else None)
+        markdown = write_report(out, scores, vals, traffic, seeds[: done + 1], steps.pop() if len(steps) == 1 else None)
         log(f"seed {seed} done; report in {out / 'cross_world.md'}")
     return markdown
 
 
-def write_report(out: pathlib.Path, scores: dict, vals: dict, seeds, train_steps: int | None) -> str:
+def write_report(out: pathlib.Path, scores: dict, vals: dict, traffic: dict, seeds, train_steps: int | None) -> str:
     fmt = lambda m, h, sign="": f"{m:{sign}.3f} ± {h:.3f}" if h == h else f"{m:{sign}.3f}"
     names = list(vals)
     lines = [f"### Cross-world: trained on a world's train split ({train_steps} steps), evaluated on each validation split",
@@ -109,8 +110,7 @@ def write_report(out: pathlib.Path, scores: dict, vals: dict, seeds, train_steps
                          for key, _ in METRICS]
                 lines.append(f"- on {eval_world}: trained on {eval_world} minus trained on {other}: "
                              + " / ".join(fmt(*d, sign="+") for d in diffs))
-    summaries = {n: traffic_statistics(v, dataset_step_s(v)).summary() for n, v in vals.items()}
-    lines += ["", "Traffic statistics of the validation splits:", "", markdown_table(summaries)]
+    lines += ["", "Traffic statistics of the validation splits:", "", markdown_table(traffic)]
     markdown = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     (out / "cross_world.md").write_text(markdown)

@@ -361,6 +361,11 @@ def read_network(net_file):
     return sumolib.net.readNet(str(net_file), withInternal=True)
 
 
+def _same_street(a: str, b: str) -> bool:
+    """Edge ids are "<from node>_<to node>": the reversed id is the same street the other way."""
+    return a.split("_")[::-1] == b.split("_")
+
+
 def reachable_exits(net, plan: NetworkPlan) -> dict[str, tuple[str, ...]]:
     """For each entry of the plan, the exits a vehicle can reach from it (breadth-first over the
     built network's connections; a U-turn back onto the entry's own street does not count)."""
@@ -373,8 +378,7 @@ def reachable_exits(net, plan: NetworkPlan) -> dict[str, tuple[str, ...]]:
                 if nxt.getID() not in seen:
                     seen.add(nxt.getID())
                     todo.append(nxt)
-        # Edge ids are "<from node>_<to node>": the reversed id is the same street the other way.
-        found[entry] = tuple(e for e in plan.exits if e in seen and e.split("_")[::-1] != entry.split("_"))
+        found[entry] = tuple(e for e in plan.exits if e in seen and not _same_street(e, entry))
     return found
 
 
@@ -470,7 +474,7 @@ def _ego_route(traci, plan: NetworkPlan, rng) -> tuple[str, ...]:
     best = ()
     best_length = -1.0
     for end in plan.ego_exits:
-        if end.split("_")[::-1] == origin.split("_"):
+        if _same_street(end, origin):
             continue
         route = traci.simulation.findRoute(origin, end)
         if route.edges and route.length > best_length:
@@ -532,7 +536,7 @@ def simulate_sumo_traffic(config: TrafficConfig, network: str, region_margin_m: 
     traffic = TrafficRecord(
         times=times, ego_box=ego_box, ego_speed=ego_speed,
         track_ids=np.arange(1, num_tracks + 1, dtype=np.int64),
-        category=np.array([c for c, _ in tracks], dtype="<U16"),
+        category=np.array(tracks, dtype="<U16"),
         present=present, box=box, speed=speed, lanes=clipped, unusable=unusable, junctions=near_junctions)
     return traffic, SumoRun(plan, route, len(trips))
 
@@ -544,7 +548,7 @@ EGO_ENTRY_WAIT_S = 30.0
 def _record(traci, config: TrafficConfig, plan: NetworkPlan, route, rng, step_s: float, record_radius_m: float):
     """Warm up, insert the ego, let it drive in, then step and read every frame.
 
-    Returns ``(ego_box (T, 6), ego_speed (T,), tracks, rows, unusable)``, or None when the ego
+    Returns ``(ego_box (T, 6), ego_speed (T,), tracks (each track's category), rows, unusable)``, or None when the ego
     could not enter its route (a queue back to the network's fringe).
     """
     category = {name: cat for name, _, cat, *_ in VEHICLE_TYPES}
@@ -563,7 +567,7 @@ def _record(traci, config: TrafficConfig, plan: NetworkPlan, route, rng, step_s:
             return None
     for _ in range(int(round(EGO_LEAD_S / step_s))):
         traci.simulationStep()
-    tracks: list[tuple[str, tuple[float, float, float]]] = []  # (category, (length, width, height))
+    tracks: list[str] = []  # each track's category (its size is in every box)
     index: dict[str, int] = {}
     rows, ego_boxes, ego_speeds = [], [], []
     unusable = "ego" not in traci.vehicle.getIDList()
@@ -589,7 +593,7 @@ def _record(traci, config: TrafficConfig, plan: NetworkPlan, route, rng, step_s:
                 continue
             if vid not in index:
                 index[vid] = len(tracks)
-                tracks.append((category[type_id], size))
+                tracks.append(category[type_id])
             frame_rows.append((index[vid], b, float(abs(traci.vehicle.getSpeed(vid)))))
         rows.append(frame_rows)
     return np.asarray(ego_boxes, np.float64), np.asarray(ego_speeds), tracks, rows, bool(unusable)
