@@ -27,6 +27,7 @@ from dogm_jax.data.build import build_dataset
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.errors import ConfigError, DogmError
 from dogm_jax.eval import evaluate as evaluation
+from dogm_jax.models.ogm import KINDS as OGM_KINDS
 from dogm_jax.models.ogm import OGMConfig
 from dogm_jax.train.loop import restore_trained, train
 from experiments import plots
@@ -157,7 +158,8 @@ def variant(setup: Setup, name: str) -> ExperimentConfig:
       annotation / simulated-detector semantics (Table I);
     - ``ours``, ``dogm``, ``dogm_map``, ``dogm_semantics``: the ablation (Table II), trained on
       perceived vehicles; ``ours`` is DOGM + map + semantics;
-    - ``predrnn`` / ``taa_convlstm``: the OGM baselines (trained on the filter's future DOGM).
+    - ``predrnn`` / ``taa_convlstm`` / ``lmc_memory``: the OGM baselines (trained on the filter's
+      future DOGM, each with its own published objective: `dogm_jax.models.ogm`).
     """
     base = setup.base
     with_train = lambda **changes: dataclasses.replace(base.train, **changes)
@@ -172,7 +174,7 @@ def variant(setup: Setup, name: str) -> ExperimentConfig:
     if name in forecaster:
         model_changes, train_changes = forecaster[name]
         return dataclasses.replace(base, model=dataclasses.replace(base.model, **model_changes), train=with_train(**train_changes))
-    if name in ("predrnn", "taa_convlstm"):
+    if name in OGM_KINDS:
         model = setup.ogm_model(name)
         if not isinstance(model, OGMConfig):
             raise ConfigError(f"{setup.config_path}: ogm_model({name!r}) must return an OGMConfig")

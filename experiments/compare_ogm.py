@@ -3,8 +3,8 @@
     python -m experiments.compare_ogm --config experiments/configs/quick.py [--train-seconds 300 | --train-steps 200]
 
 Methods (all evaluated on every annotated vehicle, ``target="all"``, as in the paper's
-comparison): persistence and the DOGM filter's forward prediction (not learned); PredRNN v2 and
-TAAConvLSTM (trained OGM -> OGM on the filter's future DOGM, then post-processed into vehicles:
+comparison): persistence and the DOGM filter's forward prediction (not learned); PredRNN v2,
+TAAConvLSTM and LMC-Memory (trained OGM -> OGM on the filter's future DOGM, then post-processed into vehicles:
 `dogm_jax.eval.postprocess`); the forecaster with simulated-detector semantics and with
 annotation semantics (trained on all annotated vehicles). Writes into
 ``<out>/compare_ogm/``: ``table1.md`` / ``table1.csv`` (soft-IoU over the 2.5 s horizon,
@@ -21,12 +21,13 @@ from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.train.predict import trained_predictor
 from experiments import common
 
-METHODS = ("persistence", "filter_forecast", "predrnn", "taa_convlstm", "ours_detector_all", "ours_all")
+METHODS = ("persistence", "filter_forecast", "predrnn", "taa_convlstm", "lmc_memory", "ours_detector_all", "ours_all")
 LABELS = {
     "persistence": "Persistence (last DOGM held)",
     "filter_forecast": "DOGM filter forward prediction",
     "predrnn": "PredRNN v2",
     "taa_convlstm": "TAAConvLSTM",
+    "lmc_memory": "LMC-Memory",
     "ours_detector_all": "Ours (simulated-detector semantics)",
     "ours_all": "Ours (annotation semantics)",
 }

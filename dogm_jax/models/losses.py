@@ -1,5 +1,5 @@
-"""The paper's loss: lambda_b * BCE(pos_weight) + lambda_k * KL(future || present); and the same
-BCE for the OGM baselines (plus PredRNN v2's decoupling term)."""
+"""The paper's loss: lambda_b * BCE(pos_weight) + lambda_k * KL(future || present); and the OGM
+baselines' own frame losses (`OGM_OBJECTIVES`, plus PredRNN v2's decoupling term)."""
 
 from __future__ import annotations
 
@@ -34,12 +34,43 @@ def forecast_loss(outputs: dict, targets, *, pos_weight: float = 5.0, lambda_bce
     return lambda_bce * bce + lambda_kl * kl, {"bce": bce, "kl": kl}
 
 
-def ogm_loss(outputs: dict, future_dogm, *, pos_weight: float = 5.0, lambda_bce: float = 1.0, decouple_weight: float = 0.0):
-    """``(loss, {"bce", "decoupling"})`` of an `OGMPredictor`: the weighted BCE of its logits
-    ``(B, 5, H, W, 3)`` against the filter's future DOGM images (soft targets in [0, 1]), plus
-    ``decouple_weight`` times the decoupling term."""
-    bce = weighted_bce(outputs["logits"], future_dogm, pos_weight)
-    return lambda_bce * bce + decouple_weight * outputs["decoupling"], {"bce": bce, "decoupling": outputs["decoupling"]}
+def frame_error(probabilities, targets, objective: str):
+    """The mean frame loss ``objective`` (mse, l1, l1_l2 of `OGM_OBJECTIVES`) between forecast probabilities and
+    (soft) target frames of the same shape; every element weighs the same."""
+    error = probabilities - targets.astype(probabilities.dtype)
+    if objective == "mse":
+        return jnp.mean(error**2)
+    if objective == "l1":
+        return 0.5 * jnp.mean(jnp.abs(error))
+    if objective == "l1_l2":
+        return jnp.mean(jnp.abs(error)) + jnp.mean(error**2)
+    raise ValueError(f"unknown frame loss {objective!r}; one of mse, l1, l1_l2")
+
+
+# PredRNN v2: MSE; TAAConvLSTM: PredNet's 0.5 * L1; LMC-Memory: L1 + L2; weighted_bce: the
+# forecaster's BCE with positive weight 5 on the soft DOGM (the previous rounds' baselines' loss).
+OGM_OBJECTIVES = ("mse", "l1", "l1_l2", "weighted_bce")
+
+
+def ogm_loss(outputs: dict, future_dogm, *, objective: str, decouple_weight: float = 0.0, pos_weight: float = 5.0):
+    """``(loss, {"frame", "decoupling"[, "frame_long"]})`` of an `OGMPredictor`.
+
+    The frame loss ``objective`` of its forecast ``sigmoid(logits)`` ``(B, 5, H, W, 3)`` against
+    the filter's future DOGM images (soft targets in [0, 1]), plus ``decouple_weight`` times the
+    decoupling term, plus (LMC-Memory in training) the same frame loss of ``logits_long``, the
+    forecast recalled from the long sequence (memory alignment's phase 1).
+    """
+    def frame(logits):
+        if objective == "weighted_bce":
+            return weighted_bce(logits, future_dogm, pos_weight)
+        return frame_error(jax.nn.sigmoid(logits), future_dogm, objective)
+
+    parts = {"frame": frame(outputs["logits"]), "decoupling": outputs["decoupling"]}
+    loss = parts["frame"] + decouple_weight * outputs["decoupling"]
+    if "logits_long" in outputs:
+        parts["frame_long"] = frame(outputs["logits_long"])
+        loss = loss + parts["frame_long"]
+    return loss, parts
 
 
 class LossConfig(NamedTuple):
