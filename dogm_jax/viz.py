@@ -173,7 +173,7 @@ def time_coded_image(masks, map_image, cmap: str = "plasma") -> np.ndarray:
 
 def save_forecast_figure(path, grid: GridSpec, sample: dict, mean_probabilities, sampled_probabilities=(),
                          threshold: float = 0.5, title: str = ""):
-    """Fig. 5-like panels of one sequence.
+    """The paper's Fig. 4-like panels of one sequence (qualitative examples).
 
     Input DOGM frames at t-0.9 s and t (cells the semantic channel labels as vehicle outlined in
     yellow), the ground truth at 0.0 ... 2.5 s colour-coded by time over the map, the mean
@@ -204,5 +204,29 @@ def save_forecast_figure(path, grid: GridSpec, sample: dict, mean_probabilities,
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_postprocess_figure(path, grid: GridSpec, occupied, rules: dict, vehicles, truth, title: str = ""):
+    """The paper's Fig. 5: how an OGM forecast becomes a vehicle forecast, at one future step.
+
+    occupied: ``(H, W)`` the forecast's static + dynamic; rules: `postprocess.vehicle_rules`'
+    masks at that step, each ``(H, W)``; vehicles: ``(H, W)`` what is kept; truth: ``(H, W)``
+    the vehicles' ground truth.
+    """
+    panels = [(occupied, "OGM forecast (static + dynamic)", "gray"), (rules["drivable"], "1. drivable area", "Greens"),
+              (rules["not_other"], "2. not another category", "Blues"),
+              (rules["near_vehicle"], "3. within 2 m of a vehicle", "Oranges"),
+              (vehicles, "vehicle forecast (all three kept)", "gray"), (truth, "ground truth vehicles", "gray")]
+    extent = grid.extent_imshow()
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.1 * len(panels), 3.6))
+    for ax, (image, label, cmap) in zip(axes, panels):
+        ax.imshow(np.asarray(image, np.float32), extent=extent, interpolation="nearest", cmap=cmap, vmin=0.0, vmax=1.0)
+        ax.set_title(label, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
     fig.savefig(path, dpi=110)
     plt.close(fig)

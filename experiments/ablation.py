@@ -10,7 +10,6 @@ future steps (per-step values and the soft-IoU in the CSV).
 
 from __future__ import annotations
 
-from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.train.predict import trained_predictor
 from experiments import common
 
@@ -23,15 +22,15 @@ COLUMNS = [("method", "input", ""), ("iou_mean", "IoU@0.5", ".3f"), ("iou_mean_c
 
 def run(setup: common.Setup, variants=VARIANTS, log=print) -> tuple[list[dict], str]:
     common.ensure_dataset(setup, log)
-    val = SequenceDataset(setup.base.dataset_dir, "val")
+    split = common.report_split(setup)
     rows = []
     for name in variants:
         trained = common.train_or_restore(setup, name, log)
-        predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, val.network_grid)
-        rows.append(common.evaluate_row(LABELS[name], predict, val, semantic_source="annotations", target="perceived",
+        predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, split.network_grid)
+        rows.append(common.evaluate_row(LABELS[name], predict, split, semantic_source="annotations", target="perceived",
                                         batch_size=setup.base.train.batch_size,
-                                        provenance=common.provenance(setup, trained.checkpoint, val)))
-    title = f"Table II on the simulated world ({setup.name} config, {len(val)} validation sequences)"
+                                        provenance=common.provenance(setup, trained.checkpoint, split)))
+    title = f"Table II on the simulated world ({setup.name} config, {len(split)} {split.split} sequences)"
     return rows, common.write_tables(setup.out / "ablation", "table2", rows, COLUMNS, title)
 
 

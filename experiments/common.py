@@ -78,13 +78,15 @@ def parser(module: str, doc: str) -> argparse.ArgumentParser:
     return parser
 
 
-def experiment_parser(module: str, doc: str, train_seconds: float | None = None) -> argparse.ArgumentParser:
-    """The options of the experiment scripts: --config, --set, --out, --train-seconds, --train-steps."""
+def experiment_parser(module: str, doc: str, train_steps: int | None = None) -> argparse.ArgumentParser:
+    """The options of the experiment scripts: --config, --set, --out, --train-steps, --train-seconds."""
     p = parser(module, doc)
     p.add_argument("--out", default=None, help="output folder (default: out/experiments/<config name>)")
-    p.add_argument("--train-seconds", type=float, default=train_seconds,
-                   help=f"training budget per model, seconds (default: {train_seconds or 'the config'})")
-    p.add_argument("--train-steps", type=int, default=None, help="training budget per model, steps")
+    p.add_argument("--train-steps", type=int, default=train_steps,
+                   help=f"training budget per model, optimiser steps (default: {train_steps or 'the config'})")
+    p.add_argument("--train-seconds", type=float, default=None,
+                   help="a safety cap per model, seconds: training stops there even short of its steps, and the "
+                        "tables say so (numbers cut by it depend on the machine)")
     return p
 
 
@@ -106,9 +108,9 @@ def setup_from_args(args) -> "Setup":
 
 def load_setup(config_path: str, out: str | None = None, train_seconds: float | None = None,
                train_steps: int | None = None, overrides=()) -> Setup:
-    """Read a config file and apply ``overrides`` (``--set``); ``train_seconds`` / ``train_steps``
-    replace every model's training budget (steps: the same for every model whatever the machine's
-    load; seconds: a known run time)."""
+    """Read a config file and apply ``overrides`` (``--set``); ``train_steps`` replaces every model's
+    training budget (the same optimiser steps for every model whatever the machine's load),
+    ``train_seconds`` sets a safety cap on each model's training time (reported when it fires)."""
     module = load_config_file(config_path)
     if not hasattr(module, "ogm_model"):
         raise ConfigError(f"{config_path} defines no ogm_model(kind) (the OGM baselines' size)")
@@ -120,7 +122,7 @@ def load_setup(config_path: str, out: str | None = None, train_seconds: float | 
     if train_steps is not None:
         if train_steps < 1:
             raise ConfigError(f"--train-steps must be >= 1, got {train_steps}")
-        base = apply_overrides(base, [f"train.max_steps={int(train_steps)}", "train.max_seconds=none"])
+        base = apply_overrides(base, [f"train.max_steps={int(train_steps)}"])
     return Setup(str(config_path), base, module.ogm_model, pathlib.Path(out or f"out/experiments/{base.data.name}"))
 
 
@@ -134,21 +136,31 @@ def run_cli(main, argv=None):
         raise SystemExit(2) from None
 
 
-def ensure_dataset(setup: Setup, log=print):
-    """Build the config's dataset if it is not complete yet (resumable), with a shard progress bar."""
+def ensure_dataset(setup: Setup, log=print, workers: int = 1):
+    """Build the config's dataset if it is not complete yet (resumable; ``workers`` processes),
+    with a shard progress bar."""
     root = pathlib.Path(setup.base.dataset_dir)
     if (root / "manifest.json").is_file():
         return
     data = setup.base.data
-    shards = sum(-(-n // data.scenes_per_shard) for n in (data.num_train_scenes, data.num_val_scenes))
+    counts = (data.num_train_scenes, data.num_val_scenes, data.num_test_scenes)
+    shards = sum(-(-n // data.scenes_per_shard) for n in counts)
     bar, done = ProgressBar(f"simulate + filter + write {root}"), [0]
-    log(f"building the dataset {root} ({data.num_train_scenes} + {data.num_val_scenes} simulated scenes) ...")
+    log(f"building the dataset {root} ({' + '.join(map(str, counts))} train + val + test simulated scenes, "
+        f"{workers} process{'es' if workers > 1 else ''}) ...")
 
     def progress(line):
         done[0] += 1
         bar(done[0], shards)
 
-    build_dataset(data, root, progress=progress)
+    build_dataset(data, root, progress=progress, workers=workers)
+
+
+def report_split(setup: Setup) -> SequenceDataset:
+    """The split the tables report on: ``test`` where the dataset has one (nothing is chosen on
+    it: checkpoints are selected on ``val``), else ``val`` (and the tables say so)."""
+    manifest = json.loads((pathlib.Path(setup.base.dataset_dir) / "manifest.json").read_text())
+    return SequenceDataset(setup.base.dataset_dir, "test" if "test" in manifest["splits"] else "val")
 
 
 def variant(setup: Setup, name: str) -> ExperimentConfig:
@@ -189,31 +201,48 @@ class Trained:
     graphdef: object
     state: object
     step: int
+    status: str = "finished"  # how training ended (`train`'s status: "time cap reached" says the cap fired)
+    trained_steps: int = 0  # optimiser steps trained (the restored checkpoint may be an earlier, better one)
+    seconds: float = 0.0  # wall time of the (last) training run
 
     @property
     def checkpoint(self) -> str:
-        return f"{self.workdir}/checkpoints (step {self.step})"
+        cap = "; TIME CAP FIRED" if self.status == "time cap reached" else ""
+        return f"{self.workdir}/checkpoints (step {self.step} of {self.trained_steps} trained{cap})"
 
 
 def train_or_restore(setup: Setup, name: str, log=print, which: str = "best") -> Trained:
     """Train variant ``name`` once (resumable), then restore its ``best`` (lowest validation loss)
-    or ``latest`` checkpoint."""
+    or ``latest`` checkpoint.
+
+    A model trained to fewer steps than asked is trained on to the new budget (from its latest
+    checkpoint); one trained to more is refused (its checkpoints are past the budget).
+    """
     config = variant(setup, name)
+    t = config.train
     workdir = setup.out / "models" / name
     marker = workdir / "trained.json"
     done = json.loads(marker.read_text()) if marker.is_file() else None
-    if done is None or resume_key(done["resume_key"]) != config.resume_key():
-        if done is not None:
-            raise ConfigError(f"{workdir} holds a model of another config; delete it or use another --out")
-        t = config.train
-        log(f"training {name} (budget: {t.epochs} epochs, {t.max_steps} steps, {t.max_seconds} s) in {workdir} ...")
+    if done is not None and resume_key(done["resume_key"]) != config.resume_key():
+        raise ConfigError(f"{workdir} holds a model of another config; delete it or use another --out")
+    if done is not None and done.get("max_steps") != t.max_steps:
+        if t.max_steps is None or (done.get("max_steps") is not None and done["max_steps"] > t.max_steps):
+            raise ConfigError(f"{workdir} holds {name} trained to {done.get('max_steps') or 'all its epochs'} steps, more "
+                              f"than the budget of {t.max_steps or 'the epochs'}; delete it or use another --out")
+        done = None  # trained on below, from its latest checkpoint
+    if done is None:
+        log(f"training {name} (budget: {t.epochs} epochs, {t.max_steps} steps, cap {t.max_seconds} s) in {workdir} ...")
+        start = time.perf_counter()
         result = train(config, workdir, log=lambda line: log(f"  [{name}] {line}"))
         plots.save_training_figure(workdir)
-        marker.write_text(json.dumps({"resume_key": config.resume_key(), "status": result["status"],
-                                      "step": result["step"], "max_steps": t.max_steps, "max_seconds": t.max_seconds},
-                                     indent=1))
+        done = {"resume_key": config.resume_key(), "status": result["status"], "step": result["step"],
+                "max_steps": t.max_steps, "max_seconds": t.max_seconds, "seconds": time.perf_counter() - start}
+        marker.write_text(json.dumps(done, indent=1))
     graphdef, state, _ = restore_trained(config, workdir, which)
-    return Trained(config, workdir, graphdef, state, int(state.step))
+    if done["status"] == "time cap reached":
+        log(f"note: {name} was cut by the time cap at step {done['step']} of {t.max_steps or 'its epochs'}")
+    return Trained(config, workdir, graphdef, state, int(state.step), done["status"], int(done["step"]),
+                   float(done.get("seconds", 0.0)))
 
 
 def evaluate_row(label: str, predict, dataset: SequenceDataset, *, semantic_source: str, target: str,

@@ -1,4 +1,4 @@
-"""The paper's Table I and Fig. 4: the forecaster against OGM-prediction baselines.
+"""The paper's Table I and Fig. 6 (the retention curve): the forecaster against OGM-prediction baselines.
 
     python -m experiments.compare_ogm --config experiments/configs/quick.py [--train-seconds 300 | --train-steps 200]
 
@@ -9,7 +9,7 @@ TAAConvLSTM and LMC-Memory (trained OGM -> OGM on the filter's future DOGM, then
 annotation semantics (trained on all annotated vehicles). Writes into
 ``<out>/compare_ogm/``: ``table1.md`` / ``table1.csv`` (soft-IoU over the 2.5 s horizon,
 retention of dynamic and static vehicles at 2.5 s, IoU and PR-AUC; per-step values in the CSV)
-and ``fig4_dynamic_retention.png`` (dynamic retention per future step).
+and ``fig6_dynamic_retention.png`` (dynamic retention per future step).
 """
 
 from __future__ import annotations
@@ -42,25 +42,28 @@ COLUMNS = [
 ]
 
 
-def method_row(setup: common.Setup, method: str, val: SequenceDataset, log=print) -> dict:
-    """Evaluate one method of `METHODS` on the validation split (training it first if needed)."""
-    grid, batch_size = val.network_grid, setup.base.train.batch_size
-    semantic_source = "annotations"
+def method_predictor(setup: common.Setup, method: str, dataset: SequenceDataset, log=print):
+    """``(predict, checkpoint, semantic_source, trained)`` of one method of `METHODS` (trained
+    first if needed; ``trained`` is None for the methods that are not learned)."""
     if method == "persistence":
-        predict, checkpoint = evaluation.persistence_predictor(grid), "none (not learned)"
-    elif method == "filter_forecast":
-        predict = evaluation.filter_forecast_predictor(val, evaluation.build_config_of(val))
-        checkpoint = "none (the dataset's filter, rerun)"
-    else:
-        trained = common.train_or_restore(setup, method, log)
-        predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, grid)
-        checkpoint, semantic_source = trained.checkpoint, trained.config.train.semantic_source
-    return common.evaluate_row(LABELS[method], predict, val, semantic_source=semantic_source, target="all",
-                               batch_size=batch_size, provenance=common.provenance(setup, checkpoint, val))
+        return evaluation.persistence_predictor(dataset.network_grid), "none (not learned)", "annotations", None
+    if method == "filter_forecast":
+        predict = evaluation.filter_forecast_predictor(dataset, evaluation.build_config_of(dataset))
+        return predict, "none (the dataset's filter, rerun)", "annotations", None
+    trained = common.train_or_restore(setup, method, log)
+    predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, dataset.network_grid)
+    return predict, trained.checkpoint, trained.config.train.semantic_source, trained
+
+
+def method_row(setup: common.Setup, method: str, split: SequenceDataset, log=print) -> dict:
+    """Evaluate one method of `METHODS` on ``split`` (training it first if needed)."""
+    predict, checkpoint, semantic_source, _ = method_predictor(setup, method, split, log)
+    return common.evaluate_row(LABELS[method], predict, split, semantic_source=semantic_source, target="all",
+                               batch_size=setup.base.train.batch_size, provenance=common.provenance(setup, checkpoint, split))
 
 
 def save_retention_figure(path: pathlib.Path, rows: list[dict], title: str):
-    """Fig. 4: the share of dynamic vehicles retained at each future step, one line per method."""
+    """Fig. 6: the share of dynamic vehicles retained at each future step, one line per method."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -82,14 +85,14 @@ def save_retention_figure(path: pathlib.Path, rows: list[dict], title: str):
 
 
 def run(setup: common.Setup, methods=METHODS, log=print) -> tuple[list[dict], str]:
-    """Rows and markdown of Table I for ``methods``; writes the tables and Fig. 4."""
+    """Rows and markdown of Table I for ``methods``; writes the tables and Fig. 6."""
     common.ensure_dataset(setup, log)
-    val = SequenceDataset(setup.base.dataset_dir, "val")
-    rows = [method_row(setup, method, val, log) for method in methods]
+    split = common.report_split(setup)
+    rows = [method_row(setup, method, split, log) for method in methods]
     out = setup.out / "compare_ogm"
-    title = f"Table I on the simulated world ({setup.name} config, {len(val)} validation sequences)"
+    title = f"Table I on the simulated world ({setup.name} config, {len(split)} {split.split} sequences)"
     markdown = common.write_tables(out, "table1", rows, COLUMNS, title)
-    save_retention_figure(out / "fig4_dynamic_retention.png", rows, f"Fig. 4 ({setup.name} config, simulated world)")
+    save_retention_figure(out / "fig6_dynamic_retention.png", rows, f"Fig. 6 ({setup.name} config, simulated world)")
     return rows, markdown
 
 
@@ -100,7 +103,7 @@ def main(argv=None):
     setup = common.setup_from_args(args)
     _, markdown = run(setup, args.methods)
     print(markdown)
-    print(f"tables and Fig. 4 in {setup.out / 'compare_ogm'}")
+    print(f"tables and Fig. 6 in {setup.out / 'compare_ogm'}")
 
 
 def cli():

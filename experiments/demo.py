@@ -1,14 +1,16 @@
 """The whole pipeline on the simulated world in one command (the README's main job).
 
-    python -m experiments.demo [--config experiments/configs/quick.py] [--set FIELD=VALUE] [--train-seconds 240] [--out DIR]
+    python -m experiments.demo [--config experiments/configs/quick.py] [--set FIELD=VALUE] [--train-steps 240] [--out DIR]
 
 simulate (the built-in traffic world, lidar) -> filter (the DOGM of every sweep) -> dataset
-(sequences of the config: 32 scenes at the quick size) -> train the forecaster and PredRNN v2 ->
-evaluate them with persistence and the filter's own forward prediction (Table I's metrics, Fig. 4)
--> Fig. 5-like panels -> ``<out>/demo/report.md``, whose path is printed at the end. About 15
-minutes on a 2-core CPU at the defaults. Bigger: ``--train-seconds`` (per model), or
-``--config experiments/configs/paper.py`` (a GPU job); every step is resumable and reuses what
-is already built or trained under ``--out``.
+(sequences of the config: 40 scenes at the quick size, built by 2 processes) -> train the
+forecaster and PredRNN v2, each for the same number of optimiser steps (``DEMO_STEPS``: the same
+models on every machine for a seed) -> evaluate them with persistence and the filter's own
+forward prediction on the test split (Table I's metrics, Fig. 6) -> Fig. 4-like panels ->
+``<out>/demo/report.md``, whose path is printed at the end. About 15 minutes on a 2-core CPU at
+the defaults. Bigger: ``--train-steps`` (per model), or ``--config experiments/configs/paper.py``
+(a GPU job); every step is resumable and reuses what is already built or trained under ``--out``.
+The study over seeds that decides the paper's claims is `experiments.study`.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import jax
 from experiments import ablation, common, compare_ogm, figures
 
 DEMO_METHODS = ("persistence", "filter_forecast", "predrnn", "ours_all")
+DEMO_STEPS = 240  # optimiser steps per model (30 epochs of the quick config's 48 training sequences)
 
 
 def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], timings: dict) -> pathlib.Path:
@@ -48,7 +51,7 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
         "have some predicted cell (p > 0.1) inside their box at 2.5 s, of those whose box is on the grid then; IoU@0.5: p >= 0.5. "
         "All annotated vehicles are the target.", "",
         table,
-        f"![dynamic retention per step]({relative(setup.out / 'compare_ogm' / 'fig4_dynamic_retention.png')})", "",
+        f"![dynamic retention per step]({relative(setup.out / 'compare_ogm' / 'fig6_dynamic_retention.png')})", "",
         "## Example forecasts", "",
         *[f"![{path.stem}]({relative(path)})" for path in figure_paths], "",
         "## Training curves", "",
@@ -63,10 +66,10 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
 
 
 def main(argv=None):
-    args = common.experiment_parser("experiments.demo", __doc__, train_seconds=240.0).parse_args(argv)
+    args = common.experiment_parser("experiments.demo", __doc__, train_steps=DEMO_STEPS).parse_args(argv)
     setup = common.setup_from_args(args)
     timings, start = {}, time.perf_counter()
-    common.ensure_dataset(setup)
+    common.ensure_dataset(setup, workers=2)
     timings["simulate + filter + dataset"] = time.perf_counter() - start
     start = time.perf_counter()
     _, table = compare_ogm.run(setup, DEMO_METHODS)

@@ -1,10 +1,12 @@
-"""Fig. 5-like panels: inputs, ground truth and forecasts (mean and sampled futures) per sequence.
+"""The paper's Fig. 4 (qualitative examples): inputs, ground truth and forecasts (mean and
+sampled futures) per sequence.
 
     python -m experiments.figures --config experiments/configs/quick.py [--sequences 0 5] [--samples 3]
 
 Uses the forecaster trained on all annotated vehicles (variant ``ours_all``, shared with
-`experiments.compare_ogm`; trained first if missing). Writes ``<out>/figures/fig5_seq<N>.png``
-for each validation sequence N (see `dogm_jax.viz.save_forecast_figure`).
+`experiments.compare_ogm`; trained first if missing). Writes ``<out>/figures/fig4_seq<N>.png``
+for each sequence N of the split the tables report on (test where the dataset has one; see
+`dogm_jax.viz.save_forecast_figure`).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from experiments import common
 
 
 def busiest_sequences(val: SequenceDataset, count: int) -> list[int]:
-    """The validation sequences with the most perceived dynamic vehicles (the interesting ones)."""
+    """The sequences of a split with the most perceived dynamic vehicles (the interesting ones)."""
     flags = (val.raw(i, fields=("vehicle_dynamic", "vehicle_perceived")) for i in range(len(val)))
     dynamic = [int(np.sum(f["vehicle_dynamic"] & f["vehicle_perceived"])) for f in flags]
     return [int(i) for i in np.argsort(dynamic, kind="stable")[::-1][:count]]
@@ -31,7 +33,7 @@ def busiest_sequences(val: SequenceDataset, count: int) -> list[int]:
 
 def run(setup: common.Setup, sequences=None, samples: int = 3, seed: int = 0, log=print) -> list[pathlib.Path]:
     common.ensure_dataset(setup, log)
-    val = SequenceDataset(setup.base.dataset_dir, "val")
+    val = common.report_split(setup)
     trained = common.train_or_restore(setup, "ours_all", log)
     model = nnx.merge(trained.graphdef, trained.state.params)
     out = setup.out / "figures"
@@ -39,15 +41,15 @@ def run(setup: common.Setup, sequences=None, samples: int = 3, seed: int = 0, lo
     paths = []
     for index in sequences if sequences is not None else busiest_sequences(val, 2):
         if not 0 <= index < len(val):
-            raise ConfigError(f"--sequences: {index} is not a validation sequence (0 ... {len(val) - 1})")
+            raise ConfigError(f"--sequences: {index} is not a {val.split} sequence (0 ... {len(val) - 1})")
         sample = decode(val.raw(index), trained.config.train.semantic_source, trained.config.train.target)
         x, map_image = sample["x"][None], sample["map"][None]
         mean = jax.nn.sigmoid(model(x, map_image, mode="mean")["logits"])[0]
         futures = sample_futures(model, x, map_image, jax.random.key(seed + index), samples)[:, 0]
         name, first = val.window(index)
-        path = out / f"fig5_seq{index}.png"
+        path = out / f"fig4_seq{index}.png"
         viz.save_forecast_figure(path, val.network_grid, sample, mean, list(futures),
-                                 title=f"validation sequence {index} ({name}, frames {first}-{first + 9}); model {trained.checkpoint}")
+                                 title=f"{val.split} sequence {index} ({name}, frames {first}-{first + 9}); model {trained.checkpoint}")
         paths.append(path)
     return paths
 

@@ -1,6 +1,6 @@
 """Build a sequence dataset from a config (resumable: rerun the same command to continue).
 
-    python -m experiments.make_dataset [--config experiments/configs/quick.py] [--set data.num_train_scenes=100] [--out DIR]
+    python -m experiments.make_dataset [--config experiments/configs/quick.py] [--set data.num_train_scenes=100] [--workers 2] [--out DIR]
 
 Builds the ``data`` part of the config's ExperimentConfig into ``--out`` (default: the config's
 dataset_dir). Prints a line per shard and, at the end, a summary per split: sequences, vehicles
@@ -35,15 +35,18 @@ def summary_lines(manifest: dict, root: pathlib.Path, seconds: float) -> list[st
 def main(argv=None):
     parser = common.parser("experiments.make_dataset", __doc__)
     parser.add_argument("--out", help="dataset folder (default: the config's dataset_dir)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes building shards side by side (same bytes as 1; default: %(default)s)")
     parser.add_argument("--force", action="store_true",
                         help="rebuild shards (and the manifest) that another config made, instead of refusing")
     args = parser.parse_args(argv)
     experiment = load_experiment(args.config, args.overrides)
     config = experiment.data
     root = pathlib.Path(args.out or experiment.dataset_dir)
-    total_shards = sum(-(-n // config.scenes_per_shard) for n in (config.num_train_scenes, config.num_val_scenes))
-    print(f"building {config.name}: {config.num_train_scenes} train + {config.num_val_scenes} val scenes in "
-          f"{total_shards} shards -> {root}", flush=True)
+    counts = (config.num_train_scenes, config.num_val_scenes, config.num_test_scenes)
+    total_shards = sum(-(-n // config.scenes_per_shard) for n in counts)
+    print(f"building {config.name}: {' + '.join(map(str, counts))} train + val + test scenes in {total_shards} shards "
+          f"with {args.workers} process(es) -> {root}", flush=True)
     start = time.perf_counter()
     done = []
 
@@ -53,7 +56,7 @@ def main(argv=None):
         bar = "#" * (20 * len(done) // max(total_shards, 1))
         print(f"[{bar:<20}] {len(done)}/{total_shards} {elapsed:6.0f} s  {line}", flush=True)
 
-    manifest = build_dataset(config, root, progress=progress, force=args.force)
+    manifest = build_dataset(config, root, progress=progress, force=args.force, workers=args.workers)
     print("\n".join(summary_lines(manifest, root, time.perf_counter() - start)))
 
 

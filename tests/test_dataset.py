@@ -119,7 +119,10 @@ def test_resizing_preserves_vehicle_area():
     assert area(geometry.boxes_mask(coarse, boxes), coarse) == pytest.approx(true_area, rel=0.1)
 
 
-def test_killed_build_resumes_to_the_same_bytes(built, tmp_path):
+def test_killed_build_resumes_in_parallel_to_the_same_bytes(built, tmp_path):
+    # The reference was built serially in one process; this build is killed after one shard and
+    # resumed by two spawned workers (each a process that simulates other scenes than the serial
+    # build did before them): every shard must come out byte for byte the same.
     _, reference = built
     root = tmp_path / "resumed"
     assert build_dataset(TINY, root, progress=lambda line: None, max_new_shards=1) is None  # "killed"
@@ -128,9 +131,14 @@ def test_killed_build_resumes_to_the_same_bytes(built, tmp_path):
     half = root / "train" / ".tmp-shard-00001-999"
     half.mkdir(parents=True)
     (half / "dogm.npy").write_bytes(b"partial")
-    resumed = build_dataset(TINY, root, progress=lambda line: None)
+    lines = []
+    resumed = build_dataset(TINY, root, progress=lines.append, workers=2)
     assert resumed == reference
+    assert sum("written" in line for line in lines) == len(lines) - 1 >= 2  # the rest, by the workers
     assert not half.exists()
+    assert set(reference["splits"]) == {"train", "val", "test"}
+    with pytest.raises(ValueError, match="workers"):
+        build_dataset(TINY, root, workers=0)
 
 
 def test_different_seed_gives_a_different_dataset(built, tmp_path):

@@ -1,9 +1,11 @@
-"""The experiment scripts end to end at a tiny size: Table I, Table II, Fig. 4, Fig. 5 and the
-demo report are written, with provenance, and trained models are reused, not retrained."""
+"""The experiment scripts end to end at a tiny size: the study over 2 seeds (resumed, a damaged
+unit recomputed), Table I, Table II, Fig. 4 and Fig. 6 and the demo report are written, with
+provenance, and trained models are reused, not retrained."""
 
 import csv
 import json
 
+import numpy as np
 import pytest
 from conftest import TINY
 from test_train import TINY_MODEL
@@ -11,7 +13,7 @@ from test_train import TINY_MODEL
 from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.errors import ConfigError
 from dogm_jax.models.ogm import OGMConfig
-from experiments import ablation, common, compare_ogm, demo, figures
+from experiments import ablation, common, compare_ogm, demo, figures, postprocess_figure, study
 
 
 @pytest.fixture
@@ -21,19 +23,47 @@ def tiny_setup(tiny_dataset, tmp_path):
                             train=TrainConfig(batch_size=2, epochs=1, learning_rate=1e-3, log_every_steps=1,
                                               checkpoint_every_steps=100),
                             dataset_dir=str(root))
-    ogm = lambda kind: OGMConfig(kind=kind, grid_size=32, patch=4, hidden=8, num_layers=1, kernel=3, heads=2, attention_window=2)
+    ogm = lambda kind: OGMConfig(kind=kind, grid_size=32, patch=4, hidden=8, num_layers=1, kernel=3, heads=2, attention_window=2,
+                                 memory_slots=4, memory_dim=8)
     return common.Setup("tests/test_experiments.py (tiny)", base, ogm, tmp_path / "experiments")
 
 
-def test_compare_ablation_figures_and_report(tiny_setup):
+def test_study_then_tables_figures_and_report(tiny_setup):
+    # The study at 2 seeds trains every learned method of Tables I and II per seed and scores
+    # them on the test split; the single-seed scripts then reuse seed 0's models.
     log = []
-    rows, table1 = compare_ogm.run(tiny_setup, log=log.append)
+    markdown = study.run(tiny_setup, [0, 1], log=log.append)
+    learned = [m for m in study.TABLE_I + study.TABLE_II if m not in study.NOT_LEARNED]
+    assert sum("training " in line for line in log) == 2 * len(learned)
+    for title, _ in study.CLAIMS:
+        assert title in markdown
+    verdicts = [line for line in markdown.splitlines() if line.startswith("- **")]
+    assert len(verdicts) == len(study.CLAIMS) and all(v.split("**")[1] in ("HOLDS", "FAILS", "NOT DECIDED") for v in verdicts)
+    assert "test split** (1 sequences" in markdown and "No training was cut by a time cap." in markdown
+    assert (tiny_setup.out / "fig6_dynamic_retention.png").stat().st_size > 10_000
+    units = sorted(p.relative_to(tiny_setup.out / "evals") for p in (tiny_setup.out / "evals").rglob("*.json"))
+    assert len(units) == 2 + 2 * len(learned)  # the methods that are not learned once, not per seed
+    # Resuming: nothing is retrained or re-evaluated, and the report is the same.
+    log.clear()
+    assert study.run(tiny_setup, [0, 1], log=log.append) == markdown
+    assert not any("training " in line or "evaluate" in line for line in log)
+    # A damaged unit is recomputed (and only it).
+    (tiny_setup.out / "evals" / "seed-1" / "tableII" / "dogm.npz").write_bytes(b"broken")
+    assert study.run(tiny_setup, [0, 1], log=log.append) == markdown
+    assert not any("training " in line for line in log)
+    with pytest.raises(ConfigError, match="distinct"):
+        study.run(tiny_setup, [0, 0])
+
+    seed0 = study.seeded(tiny_setup, 0)
+    log.clear()
+    rows, table1 = compare_ogm.run(seed0, log=log.append)
+    assert not any("training " in line for line in log)  # seed 0's models, reused
     assert [r["method"] for r in rows] == [compare_ogm.LABELS[m] for m in compare_ogm.METHODS]
     for row in rows:
         assert 0.0 <= row["soft_iou_mean"] <= 1.0 and len(row["retention_dynamic"]) == 5
-        assert row["sequences"] == 1 and row["config"] == tiny_setup.config_path
-    out = tiny_setup.out / "compare_ogm"
-    assert (out / "fig4_dynamic_retention.png").stat().st_size > 10_000
+        assert row["sequences"] == 1 and row["config"] == tiny_setup.config_path and "(test, 1 sequences)" in row["dataset"]
+    out = seed0.out / "compare_ogm"
+    assert (out / "fig6_dynamic_retention.png").stat().st_size > 10_000
     with open(out / "table1.csv") as f:
         saved = list(csv.DictReader(f))
     assert [r["method"] for r in saved] == [r["method"] for r in rows]
@@ -41,37 +71,44 @@ def test_compare_ablation_figures_and_report(tiny_setup):
     assert json.loads(saved[0]["soft_iou"]) == pytest.approx(rows[0]["soft_iou"])
     # The markdown names every row's checkpoint: learned ones point at their training run.
     assert "models/predrnn/checkpoints" in table1 and "none (not learned)" in table1
-    trained_lines = sum("training " in line for line in log)
-    assert trained_lines == 4  # predrnn, taa_convlstm, ours_detector_all, ours_all
+    # The study's unit of the same model on the same split holds the same numbers.
+    unit = np.load(tiny_setup.out / "evals" / "seed-0" / "tableI" / "ours_all.npz")
+    ours = rows[compare_ogm.METHODS.index("ours_all")]
+    np.testing.assert_allclose(unit["occupancy.soft_intersection"].sum(0) / unit["occupancy.soft_union"].sum(0),
+                               ours["soft_iou"], rtol=1e-5)
 
-    rows2, table2 = ablation.run(tiny_setup, log=log.append)
+    rows2, table2 = ablation.run(seed0, log=log.append)
     assert [r["method"] for r in rows2] == list(ablation.LABELS.values())
-    assert (tiny_setup.out / "ablation" / "table2.csv").is_file() and "IoU@0.5" in table2
+    assert (seed0.out / "ablation" / "table2.csv").is_file() and "IoU@0.5" in table2
     # Variants differ: the ablation switches reach the model.
     assert len({round(r["pr_auc_mean"], 6) for r in rows2}) > 1
 
-    paths = figures.run(tiny_setup, [0], samples=2, log=log.append)
+    paths = figures.run(seed0, [0], samples=2, log=log.append)
     assert paths[0].stat().st_size > 10_000
-    with pytest.raises(ConfigError, match="not a validation sequence"):
-        figures.run(tiny_setup, [5], log=log.append)
-    # Rerunning reuses every trained model.
-    before = sum("training " in line for line in log)
-    compare_ogm.run(tiny_setup, methods=("ours_all",), log=log.append)
-    assert sum("training " in line for line in log) == before
+    with pytest.raises(ConfigError, match="not a test sequence"):
+        figures.run(seed0, [5], log=log.append)
+    assert not any("training " in line for line in log)
 
-    report = demo.report(tiny_setup, table1, paths, {"stage": 1.0})
+    fig5 = postprocess_figure.run(seed0, "predrnn", step=2, log=log.append)
+    assert fig5.stat().st_size > 10_000 and not any("training " in line for line in log)
+    with pytest.raises(ConfigError, match="step"):
+        postprocess_figure.run(seed0, step=6)
+
+    report = demo.report(seed0, table1, paths, {"stage": 1.0})
     text = report.read_text()
-    assert "Table I" in text and "fig4_dynamic_retention.png" in text and "fig5_seq0.png" in text
+    assert "Table I" in text and "fig6_dynamic_retention.png" in text and "fig4_seq0.png" in text
 
 
 def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     setup = common.load_setup("experiments/configs/quick.py", train_seconds=120)
     assert setup.base.train.max_seconds == 120.0 and setup.name == "quick"
+    assert setup.base.train.max_steps is None and setup.base.train.epochs == 60  # by steps: 60 epochs of 8
+    assert common.load_setup("experiments/configs/medium.py").base.data.num_test_scenes == 40
     assert common.variant(setup, "dogm").model.use_map is False
     assert common.variant(setup, "predrnn").model.grid_size == setup.base.model.grid_size
     assert common.variant(setup, "ours_detector_all").train.semantic_source == "detector"
-    by_steps = common.load_setup("experiments/configs/quick.py", train_steps=50)
-    assert by_steps.base.train.max_steps == 50 and by_steps.base.train.max_seconds is None
+    by_steps = common.load_setup("experiments/configs/quick.py", train_steps=50, train_seconds=300)
+    assert by_steps.base.train.max_steps == 50 and by_steps.base.train.max_seconds == 300.0  # steps, and a cap
     with pytest.raises(ConfigError, match="train-steps"):
         common.load_setup("experiments/configs/quick.py", train_steps=0)
     with pytest.raises(ConfigError, match="train-seconds"):

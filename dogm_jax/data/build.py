@@ -84,10 +84,12 @@ class BuildConfig:
     """Everything that determines a dataset (stored in its manifest).
 
     source: "sim" (the built-in simulator) or "nuscenes" (`dogm_jax.data.nuscenes`).
-    sim / num_train_scenes / num_val_scenes / seed: the simulated source; the first
-      ``num_train_scenes`` scenes are the train split, the next ``num_val_scenes`` val.
+    sim / num_train_scenes / num_val_scenes / num_test_scenes / seed: the simulated source; the
+      first ``num_train_scenes`` scenes are the train split, the next ``num_val_scenes`` val,
+      the next ``num_test_scenes`` test (no test split when 0). Selection (checkpoints, any
+      choice) is made on val; test is the split nothing was chosen on.
     nuscenes: where the nuScenes source is and which splits it uses (its splits decide the
-      scenes; ``num_train_scenes`` / ``num_val_scenes`` apply to the simulator only).
+      scenes; the ``num_*_scenes`` apply to the simulator only).
     filter: the DOGM filter (its grid is every sequence's grid frame layout).
     warmup_frames, input_frames, target_step_frames, num_targets, window_stride_frames: the
       window shape in frames of 0.1 s (paper: 10 input frames, targets every 5 frames, 6 targets,
@@ -108,6 +110,7 @@ class BuildConfig:
     nuscenes: NuScenesConfig = NuScenesConfig()
     num_train_scenes: int = 8
     num_val_scenes: int = 2
+    num_test_scenes: int = 0
     seed: int = 0
     filter: FilterParams = FilterParams()
     warmup_frames: int = 10
@@ -128,7 +131,7 @@ class BuildConfig:
         check_fields(self, {
             "name": text(nonempty=True), "source": one_of(*SOURCES), "sim": instance_of(SimConfig),
             "nuscenes": instance_of(NuScenesConfig), "num_train_scenes": integer(0), "num_val_scenes": integer(0),
-            "seed": integer(0), "filter": instance_of(FilterParams), "warmup_frames": integer(0), "input_frames": integer(1),
+            "num_test_scenes": integer(0), "seed": integer(0), "filter": instance_of(FilterParams), "warmup_frames": integer(0), "input_frames": integer(1),
             "target_step_frames": integer(1), "num_targets": integer(2), "window_stride_frames": integer(1),
             "network_size": integer(1), "semantic_rule": one_of(*semantics.SEMANTIC_RULES),
             "occupied_threshold": number(0, 1, lo_open=True, hi_open=True), "detector": instance_of(DetectorConfig),
@@ -431,18 +434,25 @@ def make_source(config: BuildConfig) -> SceneSource:
         return NuScenesSource(n.dataroot, n.version, "all", n.splits_file or None, n.cache_dir or None)
     from dogm_jax.sim.scene import SimSource
 
-    return SimSource(config.num_train_scenes + config.num_val_scenes, config.seed, config.sim)
+    return SimSource(config.num_train_scenes + config.num_val_scenes + config.num_test_scenes, config.seed, config.sim)
 
 
 def split_scenes(config: BuildConfig, source: SceneSource) -> dict[str, list[str]]:
-    """Train / val scene names (splits are by scene, never by window)."""
+    """Train / val [/ test] scene names (splits are by scene, never by window)."""
     names = list(source.scene_names())
     if config.source == "nuscenes":
         n = config.nuscenes
-        return {split: split_scene_names(name, names, n.splits_file or None)
-                for split, name in (("train", n.train_split), ("val", n.val_split))}
-    return {"train": names[: config.num_train_scenes],
-            "val": names[config.num_train_scenes : config.num_train_scenes + config.num_val_scenes]}
+        named = [("train", n.train_split), ("val", n.val_split)] + ([("test", n.test_split)] if n.test_split else [])
+        return {split: split_scene_names(name, names, n.splits_file or None) for split, name in named}
+    ends = np.cumsum([config.num_train_scenes, config.num_val_scenes, config.num_test_scenes])
+    splits = {"train": names[: ends[0]], "val": names[ends[0] : ends[1]], "test": names[ends[1] : ends[2]]}
+    return {split: scenes for split, scenes in splits.items() if split != "test" or scenes}
+
+
+def split_shards(config: BuildConfig, splits: dict[str, list[str]]) -> list[tuple[str, int, list[str]]]:
+    """Every shard of a build, in order: ``(split, shard index, its scene names)``."""
+    return [(split, i, names[first : first + config.scenes_per_shard])
+            for split, names in splits.items() for i, first in enumerate(range(0, len(names), config.scenes_per_shard))]
 
 
 def _shard_complete(path: pathlib.Path) -> dict | None:
@@ -536,7 +546,7 @@ def _mismatch(what: str, recorded: dict | None, config_json: dict) -> str:
 
 
 def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = print,
-                  max_new_shards: int | None = None, force: bool = False) -> dict | None:
+                  max_new_shards: int | None = None, force: bool = False, workers: int = 1) -> dict | None:
     """Build (or resume building) the dataset of ``config`` under ``root``.
 
     Resuming reuses complete shards only if they record this config (its digest); a folder that
@@ -548,16 +558,21 @@ def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = p
       max_new_shards: stop after writing this many new shards (without a manifest): a build can
         be done in parts; rerunning continues it.
       force: rebuild shards (and the manifest) of another config instead of refusing.
+      workers: processes that build shards side by side (spawned, each with its own scene
+        source; every window's keys and random draws come from its scene and window index, so
+        the shards have the same bytes as a serial build's).
     Returns:
       The manifest (also written to ``root/manifest.json``), or None if stopped early.
     """
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"build_dataset: workers must be an integer >= 1, got {workers!r}")
     root = pathlib.Path(root)
     root.mkdir(parents=True, exist_ok=True)
     with _BuildLock(root):
-        return _build_locked(config, root, progress, max_new_shards, force)
+        return _build_locked(config, root, progress, max_new_shards, force, workers)
 
 
-def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_shards, force) -> dict | None:
+def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_shards, force, workers) -> dict | None:
     config_json = json.loads(config.to_json())
     digest = config_sha256(config_json)
     refuse = lambda reason: DatasetError(f"{reason}; build into a new folder, or pass --force (force=True) to rebuild "
@@ -577,54 +592,90 @@ def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_sha
         shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
     source = make_source(config)
     splits = split_scenes(config, source)
-    shapes = field_shapes(config.network_grid.rows, config.network_grid.cols, config.input_frames, config.num_targets,
-                          config.max_vehicles)
-    written = 0
+    all_names = list(source.scene_names())
+    metas, missing = {}, []
+    for split, shard_index, group in split_shards(config, splits):
+        directory = root / split / f"shard-{shard_index:05d}"
+        meta = _shard_complete(directory)
+        if meta is not None and meta.get("config_sha256") != digest:
+            if not force:
+                raise refuse(_mismatch(f"shard {directory}", meta.get("config"), config_json))
+            meta = None  # rebuilt below
+        if meta is None:
+            missing.append((split, shard_index, group))
+        else:
+            metas[split, shard_index] = meta
+            progress(f"[{split}] shard {shard_index} already complete: {meta['count']} sequences")
+    todo = missing if max_new_shards is None else missing[:max_new_shards]
+    jobs = [(split, i, group, [all_names.index(name) for name in group]) for split, i, group in todo]
+    if workers > 1 and len(jobs) > 1:
+        import concurrent.futures
+        import multiprocessing
+
+        # Spawned, not forked: a forked JAX (or libsumo) process is not safe to use.
+        with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
+                                                    initializer=_worker_init, initargs=(config,)) as pool:
+            futures = {pool.submit(_worker_build, root, *job): job for job in jobs}
+            for future in concurrent.futures.as_completed(futures):
+                split, i, group, _ = futures[future]
+                metas[split, i] = meta = future.result()
+                progress(f"[{split}] shard {i} written: {len(group)} scenes, {meta['count']} sequences")
+    else:
+        for split, i, group, indices in jobs:
+            metas[split, i] = meta = build_shard(config, source, root, split, i, group, indices)
+            progress(f"[{split}] shard {i} written: {len(group)} scenes, {meta['count']} sequences")
+    if len(todo) < len(missing):
+        return None
     manifest = {"schema_version": SCHEMA_VERSION, "config": config_json,
                 "fields": {k: {"dtype": d, "encoding": e} for k, (d, e) in FIELDS.items()},
                 "network_grid": dataclasses.asdict(config.network_grid), "splits": {}}
-    all_names = list(source.scene_names())
     for split, names in splits.items():
         shards, total = [], WindowStats()
-        for shard_index, first_scene in enumerate(range(0, len(names), config.scenes_per_shard)):
-            group = names[first_scene : first_scene + config.scenes_per_shard]
-            directory = root / split / f"shard-{shard_index:05d}"
-            meta = _shard_complete(directory)
-            if meta is not None and meta.get("config_sha256") != digest:
-                if not force:
-                    raise refuse(_mismatch(f"shard {directory}", meta.get("config"), config_json))
-                meta = None  # rebuilt below
-            if meta is None:
-                if max_new_shards is not None and written >= max_new_shards:
-                    return None
-                samples, stats, windows = [], WindowStats(), []
-                for name in group:
-                    scene = materialize(source.load_scene(name))
-                    scene_index = all_names.index(name)
-                    firsts = window_starts(len(scene), config)
-                    keys_rngs = [window_key_and_rng(config, scene_index, w) for w in range(len(firsts))]
-                    batch = config.filter_batch or (1 if jax.default_backend() == "cpu" else len(firsts))
-                    for b in range(0, len(firsts), batch):
-                        chunk = list(range(b, min(b + batch, len(firsts))))
-                        filtered = filter_windows(scene, [firsts[w] for w in chunk], config, [keys_rngs[w][0] for w in chunk])
-                        for w, result in zip(chunk, filtered):
-                            key, rng = keys_rngs[w]
-                            sample, window_stats = build_window(scene, firsts[w], config, key, rng, filtered=result)
-                            samples.append(sample)
-                            stats.add(window_stats)
-                            windows.append([name, firsts[w]])
-                if not samples:
-                    raise ValueError(f"scenes {group} are too short for one window of {config.window_frames} frames")
-                meta = write_shard(directory, samples, {"count": len(samples), "scenes": group, "windows": windows,
-                                                        "stats": dataclasses.asdict(stats), "config_sha256": digest,
-                                                        "config": config_json}, shapes)
-                written += 1
-                progress(f"[{split}] shard {shard_index} written: {len(group)} scenes, {meta['count']} sequences")
-            else:
-                progress(f"[{split}] shard {shard_index} already complete: {meta['count']} sequences")
-            total.add(WindowStats(**meta["stats"]))
-            shards.append({"name": directory.name, "count": meta["count"], "files": meta["files"]})
+        for (shard_split, i), meta in sorted(metas.items(), key=lambda item: item[0][1]):
+            if shard_split == split:
+                total.add(WindowStats(**meta["stats"]))
+                shards.append({"name": f"shard-{i:05d}", "count": meta["count"], "files": meta["files"]})
         manifest["splits"][split] = {"scenes": names, "sequences": total.sequences, "shards": shards,
                                      "stats": dataclasses.asdict(total), "summary": total.summary()}
     _write_manifest(manifest_path, manifest)
     return manifest
+
+
+def build_shard(config: BuildConfig, source: SceneSource, root: pathlib.Path, split: str, shard_index: int,
+                group: list[str], scene_indices: list[int]) -> dict:
+    """Filter and write one shard: the windows of the scenes ``group`` (their indices in the
+    source: the seeds of their windows). Returns the shard's meta."""
+    config_json = json.loads(config.to_json())
+    shapes = field_shapes(config.network_grid.rows, config.network_grid.cols, config.input_frames, config.num_targets,
+                          config.max_vehicles)
+    samples, stats, windows = [], WindowStats(), []
+    for name, scene_index in zip(group, scene_indices):
+        scene = materialize(source.load_scene(name))
+        firsts = window_starts(len(scene), config)
+        keys_rngs = [window_key_and_rng(config, scene_index, w) for w in range(len(firsts))]
+        batch = config.filter_batch or (1 if jax.default_backend() == "cpu" else len(firsts))
+        for b in range(0, len(firsts), batch):
+            chunk = list(range(b, min(b + batch, len(firsts))))
+            filtered = filter_windows(scene, [firsts[w] for w in chunk], config, [keys_rngs[w][0] for w in chunk])
+            for w, result in zip(chunk, filtered):
+                key, rng = keys_rngs[w]
+                sample, window_stats = build_window(scene, firsts[w], config, key, rng, filtered=result)
+                samples.append(sample)
+                stats.add(window_stats)
+                windows.append([name, firsts[w]])
+    if not samples:
+        raise ValueError(f"scenes {group} are too short for one window of {config.window_frames} frames")
+    return write_shard(root / split / f"shard-{shard_index:05d}", samples,
+                       {"count": len(samples), "scenes": group, "windows": windows, "stats": dataclasses.asdict(stats),
+                        "config_sha256": config_sha256(config_json), "config": config_json}, shapes)
+
+
+_WORKER: dict = {}  # a build worker's config and scene source (made once per process)
+
+
+def _worker_init(config: BuildConfig):
+    _WORKER["config"], _WORKER["source"] = config, make_source(config)
+
+
+def _worker_build(root: pathlib.Path, split: str, shard_index: int, group: list[str], scene_indices: list[int]) -> dict:
+    return build_shard(_WORKER["config"], _WORKER["source"], root, split, shard_index, group, scene_indices)

@@ -99,20 +99,21 @@ class NuScenesConfig:
     """Where a dataset build finds nuScenes (`dogm_jax.data.build.BuildConfig.nuscenes`).
 
     dataroot: the folder with ``<version>/``, ``samples/``, ``sweeps/``, ``maps/``.
-    train_split / val_split: split names (see `split_scene_names`); splits_file: optional JSON of
-    split lists; cache_dir: where the extracted index is cached ("" = the default).
+    train_split / val_split / test_split: split names (see `split_scene_names`; no test split
+    when test_split is ""); splits_file: optional JSON of split lists; cache_dir: where the extracted index is cached ("" = the default).
     """
 
     dataroot: str = ""
     version: str = "v1.0-mini"
     train_split: str = "mini_train"
     val_split: str = "mini_val"
+    test_split: str = ""
     splits_file: str = ""
     cache_dir: str = ""
 
     def __post_init__(self):
         check_fields(self, {"dataroot": text(), "version": text(nonempty=True), "train_split": text(nonempty=True),
-                            "val_split": text(nonempty=True), "splits_file": text(), "cache_dir": text()})
+                            "val_split": text(nonempty=True), "test_split": text(), "splits_file": text(), "cache_dir": text()})
 
 
 class NuScenesError(DogmError):

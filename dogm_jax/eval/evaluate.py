@@ -71,15 +71,17 @@ def build_config_of(dataset: SequenceDataset) -> build.BuildConfig:
     return build.config_from_json(dataset.manifest["config"])
 
 
-def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: int = 8,
-                   semantic_source: str = "annotations", target: str = "perceived", n_future: int = 5,
-                   progress: Callable[[int, int], None] | None = None) -> dict:
-    """Evaluate ``predict`` over every sequence of ``dataset`` (in order). Returns `summarize`'s dict.
+def sequence_counts(dataset: SequenceDataset, predict: Predict, *, batch_size: int = 8,
+                    semantic_source: str = "annotations", target: str = "perceived",
+                    progress: Callable[[int, int], None] | None = None) -> tuple[tuple, dict]:
+    """The metric counts of ``predict`` on every sequence of ``dataset`` (in order).
 
+    Returns ``((OccupancyCounts, RetentionCounts), scalars)``: the counts with a leading
+    ``(N,)`` axis, one row per sequence (their sums are the pooled counts; `summarize` and
+    `metrics.bootstrap_interval` take them), and the predictor's scalars averaged over sequences.
     progress: called as ``progress(done, total)`` after each batch.
     """
     grid = dataset.network_grid
-    counts, kept = metrics.empty_counts(n_future), metrics.empty_retention(n_future)
     per_sequence: list[tuple] = []  # (OccupancyCounts, RetentionCounts) of each batch, a leading (B,) axis
     scalar_sums: dict[str, float] = {}
     done = 0
@@ -87,11 +89,9 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
                                  target=target):
         out = predict(batch)
         vehicles = out["vehicles"]
-        # Per-sequence counts (for the intervals); the pooled ones are their sums.
         occupancy = metrics.sample_counts(vehicles, batch["y"][:, 1:])
         vehicle_counts = metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
                                                   batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
-        counts, kept = metrics.accumulate(counts, occupancy), metrics.accumulate(kept, vehicle_counts)
         per_sequence.append(jax.device_get((occupancy, vehicle_counts)))
         n = len(batch["index"])
         for name, value in out.items():
@@ -100,8 +100,29 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
         done += n
         if progress:
             progress(done, len(dataset))
-    stacked = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *per_sequence) if per_sequence else None
-    return summarize(counts, kept, {name: total / max(done, 1) for name, total in scalar_sums.items()}, done, stacked)
+    if not per_sequence:
+        raise ValueError(f"{dataset.root} ({dataset.split}) has no sequences to evaluate")
+    stacked = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *per_sequence)
+    return stacked, {name: total / done for name, total in scalar_sums.items()}
+
+
+def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: int = 8,
+                   semantic_source: str = "annotations", target: str = "perceived",
+                   progress: Callable[[int, int], None] | None = None) -> dict:
+    """Evaluate ``predict`` over every sequence of ``dataset`` (in order). Returns `summarize`'s dict.
+
+    progress: called as ``progress(done, total)`` after each batch.
+    """
+    per_sequence, scalars = sequence_counts(dataset, predict, batch_size=batch_size, semantic_source=semantic_source,
+                                            target=target, progress=progress)
+    return summarize_sequences(per_sequence, scalars)
+
+
+def summarize_sequences(per_sequence: tuple, scalars: dict | None = None) -> dict:
+    """`summarize` of per-sequence counts (`sequence_counts`): pooled over the sequences, with the
+    bootstrap intervals and per-sequence means."""
+    counts, kept = (type(part)(*(leaf.sum(0) for leaf in part)) for part in per_sequence)
+    return summarize(counts, kept, scalars or {}, int(per_sequence[0][0].shape[0]), per_sequence)
 
 
 # The headline numbers of a table, each as a function of counts with leading axes.

@@ -44,6 +44,14 @@ def dilate(mask, radius_cells: float):
     return out
 
 
+def vehicle_rules(drivable, other, vehicles, resolution_m: float, radius_m: float = NEAR_VEHICLE_M) -> dict:
+    """The three rules' masks ``{"drivable", "not_other", "near_vehicle"}``, each ``(B, T, H, W)``
+    bool (arguments as `ogm_to_vehicles`); a cell is kept where all three hold."""
+    drivable = jnp.broadcast_to((jnp.asarray(drivable) > 0)[:, None], jnp.asarray(other).shape)
+    near = dilate(jnp.asarray(vehicles) > 0, radius_m / resolution_m)
+    return {"drivable": drivable, "not_other": ~(jnp.asarray(other) > 0), "near_vehicle": near}
+
+
 @functools.partial(jax.jit, static_argnames=("resolution_m", "radius_m"))
 def ogm_to_vehicles(dogm, drivable, other, vehicles, resolution_m: float, radius_m: float = NEAR_VEHICLE_M):
     """Vehicle probabilities from predicted DOGM images.
@@ -57,8 +65,8 @@ def ogm_to_vehicles(dogm, drivable, other, vehicles, resolution_m: float, radius
       ``(B, T, H, W)`` float32: ``static + dynamic`` where all three rules keep the cell, else 0.
     """
     occupied = jnp.clip(dogm[..., 1] + dogm[..., 2], 0.0, 1.0)
-    near = dilate(jnp.asarray(vehicles) > 0, radius_m / resolution_m)
-    keep = (jnp.asarray(drivable)[:, None] > 0) & ~(jnp.asarray(other) > 0) & near
+    rules = vehicle_rules(drivable, other, vehicles, resolution_m, radius_m)
+    keep = rules["drivable"] & rules["not_other"] & rules["near_vehicle"]
     return jnp.where(keep, occupied, 0.0).astype(jnp.float32)
 
 

@@ -66,7 +66,7 @@ def evaluate(state, graphdef, dataset: SequenceDataset, config: ExperimentConfig
     t = config.train
     predict = trained_predictor(config.model, graphdef, state, dataset.network_grid, _loss_config(t), eval_fn)
     result = run_evaluation(dataset, predict, batch_size=t.batch_size, semantic_source=t.semantic_source,
-                            target=t.target, n_future=config.model.n_future)
+                            target=t.target)
     return {f"val_{name}": value for name, value in result.items()}
 
 
@@ -213,11 +213,14 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                         parts = " ".join(f"{k} {v:.4f}" for k, v in metrics.items() if k not in ("loss", "grad_norm"))
                         log(f"epoch {epoch + 1}/{t.epochs} step {step} loss {metrics['loss']:.4f} ({parts}) {rate:.1f} samples/s")
                         window_start, window_samples = time.perf_counter(), 0
-                    out_of_budget = (t.max_steps is not None and step >= t.max_steps) or (
-                        t.max_seconds is not None and time.perf_counter() - start_time >= t.max_seconds)
-                    if stop.received or out_of_budget:
+                    steps_done = t.max_steps is not None and step >= t.max_steps
+                    # The time limit is a safety cap: its firing is reported (a run cut by it is
+                    # not reproducible on another machine).
+                    time_up = t.max_seconds is not None and time.perf_counter() - start_time >= t.max_seconds
+                    if stop.received or steps_done or time_up:
                         save(epoch, batch_index + 1)
-                        status = f"stopped by {stop.received}" if stop.received else "budget reached"
+                        status = (f"stopped by {stop.received}" if stop.received else
+                                  "step budget reached" if steps_done else "time cap reached")
                         log(f"{status}: checkpoint at step {step}")
                         return {"status": status, "step": step, "epoch": epoch, "val": val}
                     if step % t.checkpoint_every_steps == 0 and batch_index + 1 < steps_per_epoch:

@@ -3,10 +3,10 @@
     from experiments.configs.notebook import get_config
     config = get_config("small")       # "tiny" (what the test suite runs), "small", "large"
 
-tiny: 3 short scenes, a 0.5 m filter grid, a 32 x 32 network grid, a tiny model, a few steps;
+tiny: 4 short scenes (train 2, val 1, test 1), a 0.5 m filter grid, a 32 x 32 network grid, a tiny model, a few steps;
 seconds; its dataset and runs go to ``<root>/tiny/``. small: the quick config's dataset (shared
-with `experiments.demo` at ``out/datasets/quick``: built once, about 3 minutes) and model, 3
-minutes of training; large: the same with the quick config's 10 minutes of training. Their
+with `experiments.demo` at ``out/datasets/quick``: built once, about 3 minutes) and model, 160
+training steps (about 3 minutes); large: the same with the quick config's 480 steps. Their
 runs go to ``<root>/<size>/``.
 """
 
@@ -32,7 +32,7 @@ def get_config(size: str = "small", root: str = "out/notebooks") -> ExperimentCo
         data = BuildConfig(
             name="notebook-tiny",
             sim=SimConfig(scene_types=("urban", "intersection"), duration_s=4.0, lidar=LidarSpec(num_rings=16, num_azimuth=500)),
-            num_train_scenes=2, num_val_scenes=1, seed=7,
+            num_train_scenes=2, num_val_scenes=1, num_test_scenes=1, seed=7,
             filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.5), num_particles=2**13,
                                 num_birth_particles=2**11, num_azimuth_bins=360),
             warmup_frames=5, network_size=32, scenes_per_shard=1)
@@ -41,4 +41,4 @@ def get_config(size: str = "small", root: str = "out/notebooks") -> ExperimentCo
         train = TrainConfig(batch_size=2, epochs=2, learning_rate=1e-3, log_every_steps=1, checkpoint_every_steps=100)
         return ExperimentConfig(data=data, model=model, train=train, dataset_dir=dataset_dir)
     base = quick.get_config()
-    return base if size == "large" else dataclasses.replace(base, train=dataclasses.replace(base.train, max_seconds=180.0))
+    return base if size == "large" else dataclasses.replace(base, train=dataclasses.replace(base.train, max_steps=160))

@@ -1,9 +1,10 @@
 """The quick CPU experiment.
 
-Data: 32 simulated scenes of 8 s (2 windows each: 48 train / 16 val sequences) of the default world (SUMO
+Data: 40 simulated scenes of 8 s (2 windows each: 48 train / 16 val / 16 test sequences) of the default world (SUMO
 networks; `quick_highway_env.py` is the same on highway-env), the paper's
-60 x 60 m window filtered at 0.2 m, a 64 x 64 network grid; builds in about 3 minutes on a
-2-core CPU. Model: `ForecasterConfig.quick` (~0.5 M parameters). Training: about 10 minutes.
+60 x 60 m window filtered at 0.2 m, a 64 x 64 network grid; builds in about 4 minutes on a
+2-core CPU. Model: `ForecasterConfig.quick` (~0.5 M parameters). Training: 60 epochs = 480
+optimiser steps (about 10 minutes), by steps so that every machine trains the same model.
 
     python -m experiments.make_dataset --config experiments/configs/quick.py
     python -m experiments.train --config experiments/configs/quick.py --out out/train/quick
@@ -21,7 +22,7 @@ from dogm_jax.sim.scene import SimConfig
 def get_config() -> ExperimentConfig:
     return ExperimentConfig(data=data_config(), model=ForecasterConfig.quick(grid_size=64),
                             train=TrainConfig(batch_size=6, epochs=60, learning_rate=1e-3, grad_clip=5.0,
-                                              log_every_steps=8, checkpoint_every_steps=200, max_seconds=600.0),
+                                              log_every_steps=8, checkpoint_every_steps=200),
                             dataset_dir="out/datasets/quick")
 
 
@@ -31,6 +32,7 @@ def data_config() -> BuildConfig:
         sim=SimConfig(duration_s=8.0),
         num_train_scenes=24,
         num_val_scenes=8,
+        num_test_scenes=8,
         seed=0,
         # The paper's 60 x 60 m window at 0.2 m instead of 0.1 m: 4x fewer cells to filter.
         filter=FilterParams(grid=GridSpec(-10.0, 50.0, -30.0, 30.0, 0.2), num_particles=2**16,

@@ -1,0 +1,341 @@
+"""The study that decides the paper's claims: Table I, Table II and the retention curve over seeds.
+
+    python -m experiments.study --config experiments/configs/medium.py --seeds 0 1 2 [--train-steps N] [--workers 2] [--out DIR]
+
+One command, resumable: the dataset (built with ``--workers`` processes), every learned model of
+every seed (trained by optimiser steps, the same budget for every learned method; its checkpoint
+selected by validation loss) and every evaluation (a method on the **test** split for a seed:
+its per-sequence counts in ``<out>/evals/``) is a unit, skipped when it is done and still
+matches its config, checkpoint and dataset. ``<out>/study.md`` is rewritten after each seed:
+
+- Table I (every annotated vehicle the target) and Table II (perceived vehicles): each metric's
+  mean ± std over seeds, and the 95 % bootstrap interval of the seed mean over test sequences
+  (the same resampled sequences for every seed: a resample is a test set);
+- Fig. 6 (``fig6_dynamic_retention.png``): dynamic retention per future step, mean over seeds;
+- one line per claim of the paper (`CLAIMS`) with its verdict on this data: *holds* where every
+  difference it needs has a paired bootstrap interval above 0, *fails* where one is below 0,
+  *not decided* otherwise, each with its margin, interval and the seeds that agree;
+- the wall time of each stage.
+
+Selection is on ``val`` only (checkpoints); nothing is chosen on ``test``. Needs a dataset with a
+test split (``data.num_test_scenes`` > 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.errors import ConfigError
+from dogm_jax.eval import evaluate as evaluation
+from dogm_jax.eval import metrics
+from dogm_jax.train.predict import trained_predictor
+from experiments import ablation, common, compare_ogm
+
+TABLE_I = compare_ogm.METHODS  # target: every annotated vehicle
+TABLE_II = ablation.VARIANTS  # target: the perceived vehicles
+NOT_LEARNED = ("persistence", "filter_forecast")
+BASELINES = ("predrnn", "taa_convlstm", "lmc_memory")
+LABELS = {**compare_ogm.LABELS, **ablation.LABELS}
+
+# (metric key, header)
+TABLE_I_METRICS = [("soft_iou_mean", "soft-IoU"), ("retention_dynamic_at_2.5s", "dynamic retained @2.5 s"),
+                   ("retention_static_at_2.5s", "static retained @2.5 s"), ("iou_mean", "IoU@0.5"), ("pr_auc_mean", "PR-AUC")]
+TABLE_II_METRICS = [("iou_mean", "IoU@0.5"), ("pr_auc_mean", "PR-AUC"), ("soft_iou_mean", "soft-IoU")]
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """``better`` beats ``worse`` on ``metric`` in table ``table`` ("I" or "II")."""
+
+    table: str
+    better: str
+    worse: str
+    metric: str
+
+
+CLAIMS = [
+    ("1. the forecaster beats every OGM baseline on soft-IoU (Table I)",
+     [Comparison("I", "ours_all", b, "soft_iou_mean") for b in BASELINES]),
+    ("2. it retains more dynamic vehicles at 2.5 s (Table I)",
+     [Comparison("I", "ours_all", b, "retention_dynamic_at_2.5s") for b in BASELINES]),
+    ("3. the map helps: DOGM + Map > DOGM (Table II)",
+     [Comparison("II", "dogm_map", "dogm", m) for m in ("iou_mean", "pr_auc_mean")]),
+    ("4. semantics help most: DOGM + Semantics > DOGM + Map, the full model best (Table II)",
+     [Comparison("II", "dogm_semantics", "dogm_map", m) for m in ("iou_mean", "pr_auc_mean")]
+     + [Comparison("II", "ours", other, m) for other in ("dogm", "dogm_map", "dogm_semantics") for m in ("iou_mean", "pr_auc_mean")]),
+    ("5. detector semantics cost against annotation semantics, but still beat the baselines (Table I)",
+     [Comparison("I", "ours_all", "ours_detector_all", "soft_iou_mean")]
+     + [Comparison("I", "ours_detector_all", b, "soft_iou_mean") for b in BASELINES]),
+]
+
+
+def seeded(setup: common.Setup, seed: int) -> common.Setup:
+    """The setup of one seed: its models under ``<out>/seed-<seed>/models/``."""
+    train = dataclasses.replace(setup.base.train, seed=seed)
+    return dataclasses.replace(setup, base=dataclasses.replace(setup.base, train=train), out=setup.out / f"seed-{seed}")
+
+
+# ----------------------------------------------------------------------------- evaluation units
+
+
+def _digest(value) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def save_counts(path: pathlib.Path, per_sequence: tuple, meta: dict):
+    """An evaluation unit: per-sequence counts (``.npz``) and then its meta (``.json``, written last:
+    a unit without it is incomplete)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    occupancy, retention = per_sequence
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **{f"occupancy.{k}": np.asarray(v) for k, v in occupancy._asdict().items()},
+             **{f"retention.{k}": np.asarray(v) for k, v in retention._asdict().items()})
+    tmp.replace(path.with_suffix(".npz"))
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=1))
+
+
+def load_counts(path: pathlib.Path, key: str, sequences: int) -> tuple | None:
+    """The unit's counts if it is complete, of ``key`` and of ``sequences`` sequences; else None."""
+    try:
+        meta = json.loads(path.with_suffix(".json").read_text())
+        with np.load(path.with_suffix(".npz")) as data:
+            occupancy = metrics.OccupancyCounts(*(data[f"occupancy.{k}"] for k in metrics.OccupancyCounts._fields))
+            retention = metrics.RetentionCounts(*(data[f"retention.{k}"] for k in metrics.RetentionCounts._fields))
+    except (OSError, ValueError, KeyError):
+        return None
+    if meta.get("key") != key or occupancy.soft_intersection.shape[0] != sequences:
+        return None
+    return (occupancy, retention), meta
+
+
+def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDataset, out: pathlib.Path,
+                  log=print) -> tuple[tuple, dict]:
+    """``(per-sequence counts, meta)`` of ``method`` in ``table`` on the test split (trained
+    first if needed); computed once, then read back."""
+    seed = "none" if method in NOT_LEARNED else setup.out.name
+    path = out / "evals" / seed / f"table{table}" / method
+    dataset_key = test.manifest["splits"]["test"]["shards"]
+    if method in NOT_LEARNED:
+        key, trained = _digest([method, dataset_key]), None
+    else:
+        config = common.variant(setup, method)
+        marker = setup.out / "models" / method / "trained.json"
+        trained_record = json.loads(marker.read_text()) if marker.is_file() else None
+        key = None if trained_record is None else _digest([method, config.resume_key(), trained_record["step"], dataset_key])
+        trained = None
+    found = load_counts(path, key, len(test)) if key is not None else None
+    if found is not None:
+        return found
+    if table == "I":
+        predict, checkpoint, semantic_source, trained = compare_ogm.method_predictor(setup, method, test, log)
+        target = "all"
+    else:
+        trained = common.train_or_restore(setup, method, log)
+        predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, test.network_grid)
+        checkpoint, semantic_source, target = trained.checkpoint, "annotations", "perceived"
+    if trained is not None:
+        record = json.loads((trained.workdir / "trained.json").read_text())
+        key = _digest([method, trained.config.resume_key(), record["step"], dataset_key])
+    evaluated_from = time.perf_counter()
+    per_sequence, _ = evaluation.sequence_counts(test, predict, batch_size=setup.base.train.batch_size,
+                                                 semantic_source=semantic_source, target=target,
+                                                 progress=common.ProgressBar(f"evaluate {method} (table {table}, {seed})"))
+    meta = {"key": key, "method": method, "table": table, "seed": seed, "checkpoint": checkpoint,
+            "train_seconds": trained.seconds if trained is not None else 0.0,
+            "train_status": trained.status if trained is not None else "not learned",
+            "eval_seconds": time.perf_counter() - evaluated_from}
+    save_counts(path, per_sequence, meta)
+    return per_sequence, meta
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def headline(name: str, counts: tuple):
+    """A headline metric (`evaluation.HEADLINES`) of counts with any leading axes."""
+    return evaluation.HEADLINES[name](*counts)
+
+
+def pooled(per_sequence: tuple) -> tuple:
+    return tuple(type(part)(*(np.asarray(leaf).sum(0) for leaf in part)) for part in per_sequence)
+
+
+def seed_values(units: dict, table: str, method: str, seeds, name: str) -> np.ndarray:
+    """``(S,)`` the metric of each seed (pooled over the test sequences)."""
+    return np.asarray([float(headline(name, pooled(units[table, method, s]))) for s in seeds])
+
+
+def seed_mean_interval(per_seed: list[tuple], name: str, seed: int = 0) -> tuple[float, float]:
+    """95 % bootstrap interval over test sequences of the metric's mean over seeds."""
+    statistic = lambda resampled: np.nanmean(np.stack([headline(name, counts) for counts in resampled]), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return metrics.bootstrap_interval(per_seed, statistic, seed=seed)
+
+
+def compare(units: dict, seeds, c: Comparison) -> dict:
+    """The paired difference ``better - worse`` of ``c.metric``: mean over seeds, its 95 % bootstrap
+    interval over test sequences (the same resamples for both methods), the seeds that agree."""
+    better = [units[c.table, c.better, s] for s in seeds]
+    worse = [units[c.table, c.worse, s] for s in seeds]
+
+    def statistic(resampled):
+        a, b = resampled
+        return np.nanmean(np.stack([headline(c.metric, x) - headline(c.metric, y) for x, y in zip(a, b)]), axis=0)
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        low, high = metrics.bootstrap_interval((better, worse), statistic)
+    per_seed = seed_values(units, c.table, c.better, seeds, c.metric) - seed_values(units, c.table, c.worse, seeds, c.metric)
+    verdict = "holds" if low > 0 else "fails" if high < 0 else "not decided"
+    return {"comparison": c, "margin": float(np.nanmean(per_seed)), "ci95": (low, high),
+            "seeds_agreeing": int(np.sum(per_seed > 0)), "seeds": len(seeds), "verdict": verdict}
+
+
+def claim_verdict(results: list[dict]) -> str:
+    if any(r["verdict"] == "fails" for r in results):
+        return "FAILS"
+    return "HOLDS" if all(r["verdict"] == "holds" for r in results) else "NOT DECIDED"
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def unit_of(table: str, method: str, seed):
+    return (table, method, "none" if method in NOT_LEARNED else f"seed-{seed}")
+
+
+def table_lines(units: dict, table: str, methods, metric_columns, seeds) -> list[str]:
+    header = "| method | " + " | ".join(f"{h} (mean ± std) | 95 % CI" for _, h in metric_columns) + " |"
+    lines = [header, "|---|" + "---:|---:|" * len(metric_columns)]
+    for method in methods:
+        per_seed = [units[unit_of(table, method, s)] for s in seeds]
+        cells = []
+        for name, _ in metric_columns:
+            values = np.asarray([float(headline(name, pooled(u))) for u in per_seed])
+            low, high = seed_mean_interval(per_seed, name)
+            std = f"{np.nanstd(values, ddof=1):.3f}" if len(values) > 1 else "-"
+            cells += [f"{np.nanmean(values):.3f} ± {std}", f"[{low:.3f}, {high:.3f}]"]
+        lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def save_retention_curve(path: pathlib.Path, units: dict, seeds, title: str):
+    """Fig. 6: the share of dynamic vehicles retained at each future step (mean over seeds, band: min-max)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for method in TABLE_I:
+        curves = np.stack([metrics.retention(pooled(units[unit_of("I", method, s)])[1])[metrics.DYNAMIC] for s in seeds])
+        times = 0.5 * (np.arange(curves.shape[1]) + 1)
+        line, = ax.plot(times, 100 * np.nanmean(curves, 0), "o-", label=LABELS[method])
+        if len(seeds) > 1:
+            ax.fill_between(times, 100 * np.nanmin(curves, 0), 100 * np.nanmax(curves, 0), color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel("dynamic vehicles retained (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dict, seeds, test: SequenceDataset,
+                 stage_seconds: dict) -> str:
+    keyed = {(t, m, s): units[unit_of(t, m, s)] for t, methods in (("I", TABLE_I), ("II", TABLE_II))
+             for m in methods for s in seeds}
+    steps = sorted({common.variant(setup, m).train.max_steps for m in TABLE_I + TABLE_II if m not in NOT_LEARNED},
+                   key=str)
+    capped = sorted({f"{m['method']} ({m['seed']})" for m in metas.values() if m["train_status"] == "time cap reached"})
+    lines = [
+        f"# Study: the paper's claims on `{setup.config_path}`", "",
+        f"Seeds {list(seeds)}; every learned method trained for {', '.join(map(str, steps))} optimiser steps, its "
+        f"checkpoint chosen by validation loss; numbers on the **test split** ({len(test)} sequences of "
+        f"{len(test.manifest['splits']['test']['scenes'])} scenes that nothing was chosen on). Each cell: the "
+        "metric pooled over the test sequences, mean ± std over seeds, and the 95 % bootstrap interval over test "
+        "sequences of the seed mean (1,000 resamples). Simulated data: not comparable with the paper's nuScenes numbers.",
+        "", f"Time cap fired for: {', '.join(capped)}." if capped else "No training was cut by a time cap.", "",
+        "## Claims", "",
+    ]
+    for title, comparisons in CLAIMS:
+        results = [compare(keyed, seeds, c) for c in comparisons]
+        lines.append(f"- **{claim_verdict(results)}** — {title}")
+        for r in results:
+            c = r["comparison"]
+            lines.append(f"  - {LABELS[c.better]} − {LABELS[c.worse]}, {c.metric}: {r['margin']:+.4f} "
+                         f"[{r['ci95'][0]:+.4f}, {r['ci95'][1]:+.4f}], {r['seeds_agreeing']}/{r['seeds']} seeds agree: "
+                         f"{r['verdict']}")
+    lines += ["", "## Table I (target: every annotated vehicle)", "",
+              *table_lines(units, "I", TABLE_I, TABLE_I_METRICS, seeds), "",
+              "![Fig. 6](fig6_dynamic_retention.png)", "",
+              "## Table II (target: the vehicles perceived in the input)", "",
+              *table_lines(units, "II", TABLE_II, TABLE_II_METRICS, seeds), "",
+              "## Wall time per stage", "", "| stage | seconds |", "|---|---:|",
+              *[f"| {stage} | {seconds:.0f} |" for stage, seconds in stage_seconds.items()], ""]
+    markdown = "\n".join(lines)
+    (out / "study.md").write_text(markdown)
+    save_retention_curve(out / "fig6_dynamic_retention.png", units, seeds, f"Fig. 6 ({setup.name}, seeds {list(seeds)})")
+    return markdown
+
+
+def run(setup: common.Setup, seeds, workers: int = 1, log=print) -> str:
+    """Build, train, evaluate (each step resumable) and write the report; returns its markdown."""
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds must be distinct seeds, got {list(seeds)}")
+    if setup.base.data.source == "sim" and setup.base.data.num_test_scenes < 1:
+        raise ConfigError(f"{setup.config_path}: the study reports on a test split; set data.num_test_scenes > 0")
+    out = setup.out
+    start = time.perf_counter()
+    common.ensure_dataset(setup, log, workers=workers)
+    stage_seconds = {f"dataset ({workers} process{'es' if workers > 1 else ''}; 0 if it was built before)":
+                     time.perf_counter() - start}
+    try:
+        test = SequenceDataset(setup.base.dataset_dir, "test")
+    except Exception as error:  # a dataset built without a test split
+        raise ConfigError(f"{setup.base.dataset_dir} has no test split ({error}); rebuild it with data.num_test_scenes > 0") from None
+    units, metas = {}, {}
+    for done, seed in enumerate(seeds):
+        seed_setup = seeded(setup, seed)
+        for table, methods in (("I", TABLE_I), ("II", TABLE_II)):
+            for method in methods:
+                unit = unit_of(table, method, seed)
+                if unit in units:
+                    continue
+                units[unit], metas[unit] = evaluate_unit(seed_setup, table, method, test, out, log)
+                meta = metas[unit]
+                for stage, seconds in ((f"train {method} ({meta['seed']})", meta["train_seconds"]),
+                                       (f"evaluate {method}, table {table} ({meta['seed']})", meta["eval_seconds"])):
+                    stage_seconds[stage] = stage_seconds.get(stage, 0.0) + seconds
+        markdown = write_report(setup, out, units, metas, seeds[: done + 1], test, stage_seconds)
+        log(f"seed {seed} done ({done + 1}/{len(seeds)}); report: {out / 'study.md'}")
+    return markdown
+
+
+def main(argv=None):
+    parser = common.experiment_parser("experiments.study", __doc__)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
+    parser.add_argument("--workers", type=int, default=2, help="processes building the dataset (default: %(default)s)")
+    args = parser.parse_args(argv)
+    setup = common.setup_from_args(args)
+    if args.out is None:
+        setup = dataclasses.replace(setup, out=setup.out / "study")
+    print(run(setup, args.seeds, workers=args.workers))
+    print(f"report: {setup.out / 'study.md'}")
+
+
+def cli():
+    common.run_cli(main)
+
+
+if __name__ == "__main__":
+    cli()
