@@ -9,11 +9,18 @@ separately (a second run of the same window) and excluded, as is the lidar caste
 for every object-count bucket before timing).
 
     python -m benchmarks.build_throughput [--config experiments/configs/quick.py] [--scenes 4]
+    python -m benchmarks.build_throughput --workers 1 2 [--scenes 8]
+
+With ``--workers``: the whole build (`build_dataset`, ``--scenes`` training scenes of one shard
+each, into a temporary folder) with each number of processes, in the same run; sequences per
+minute of wall time, compile included (every spawned worker compiles the filter and the lidar
+caster once), and the ratio to the first. The shards' checksums must agree.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import platform
 import tempfile
@@ -26,12 +33,35 @@ from dogm_jax.config import load_experiment
 from dogm_jax.data import build
 
 
+def compare_workers(config: build.BuildConfig, scenes: int, workers: list[int]):
+    """The build's wall time with each number of processes (a table)."""
+    config = dataclasses.replace(config, num_train_scenes=scenes, num_val_scenes=0, num_test_scenes=0, scenes_per_shard=1)
+    rows, digests = [], set()
+    for count in workers:
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            manifest = build.build_dataset(config, tmp, progress=lambda line: None, workers=count)
+            seconds = time.perf_counter() - start
+        digests.add(tuple(f["sha256"] for shard in manifest["splits"]["train"]["shards"] for f in shard["files"].values()))
+        rows.append((count, manifest["splits"]["train"]["sequences"], seconds))
+    print(f"# dataset build with 1..n processes: config {config.name}, {scenes} scenes of {config.sim.duration_s:.0f} s "
+          f"(one shard each); jax {jax.__version__} on {jax.default_backend()}, {platform.machine()}")
+    print("| processes | sequences | wall s | sequences per minute | speed-up |")
+    print("|---:|---:|---:|---:|---:|")
+    for count, sequences, seconds in rows:
+        print(f"| {count} | {sequences} | {seconds:.0f} | {60.0 * sequences / seconds:.1f} | {rows[0][2] / seconds:.2f}x |")
+    print(f"\nshards identical across process counts: {len(digests) == 1}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="experiments/configs/quick.py")
     parser.add_argument("--scenes", type=int, default=4)
+    parser.add_argument("--workers", type=int, nargs="+", default=None, help="compare whole builds with these process counts")
     args = parser.parse_args()
     config = load_experiment(args.config).data
+    if args.workers:
+        return compare_workers(config, args.scenes, args.workers)
     source = build.make_source(config)
     names = list(source.scene_names())[: args.scenes]
     times = {"simulation": 0.0, "filtering": 0.0, "rasterisation": 0.0, "writing": 0.0}

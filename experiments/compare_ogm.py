@@ -14,12 +14,10 @@ and ``fig6_dynamic_retention.png`` (dynamic retention per future step).
 
 from __future__ import annotations
 
-import pathlib
-
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.train.predict import trained_predictor
-from experiments import common
+from experiments import common, plots
 
 METHODS = ("persistence", "filter_forecast", "predrnn", "taa_convlstm", "lmc_memory", "ours_detector_all", "ours_all")
 LABELS = {
@@ -62,28 +60,6 @@ def method_row(setup: common.Setup, method: str, split: SequenceDataset, log=pri
                                batch_size=setup.base.train.batch_size, provenance=common.provenance(setup, checkpoint, split))
 
 
-def save_retention_figure(path: pathlib.Path, rows: list[dict], title: str):
-    """Fig. 6: the share of dynamic vehicles retained at each future step, one line per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    times = [0.5 * (k + 1) for k in range(len(rows[0]["retention_dynamic"]))]
-    for row in rows:
-        ax.plot(times, [100 * v for v in row["retention_dynamic"]], "o-", label=row["method"])
-    ax.set_xlabel("prediction horizon (s)")
-    ax.set_ylabel("dynamic vehicles retained (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def run(setup: common.Setup, methods=METHODS, log=print) -> tuple[list[dict], str]:
     """Rows and markdown of Table I for ``methods``; writes the tables and Fig. 6."""
     common.ensure_dataset(setup, log)
@@ -92,7 +68,8 @@ def run(setup: common.Setup, methods=METHODS, log=print) -> tuple[list[dict], st
     out = setup.out / "compare_ogm"
     title = f"Table I on the simulated world ({setup.name} config, {len(split)} {split.split} sequences)"
     markdown = common.write_tables(out, "table1", rows, COLUMNS, title)
-    save_retention_figure(out / "fig6_dynamic_retention.png", rows, f"Fig. 6 ({setup.name} config, simulated world)")
+    plots.save_retention_curve(out / "fig6_dynamic_retention.png", {row["method"]: row["retention_dynamic"] for row in rows},
+                               f"Fig. 6 ({setup.name} config, simulated world)")
     return rows, markdown
 
 

@@ -10,6 +10,7 @@ import json
 import pathlib
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -19,6 +20,30 @@ def read_metrics(workdir) -> list[dict]:
     """The records of ``<workdir>/metrics.jsonl`` (train log steps and validations)."""
     path = pathlib.Path(workdir) / "metrics.jsonl"
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def save_retention_curve(path, curves: dict, title: str):
+    """The paper's Fig. 6: the share of dynamic vehicles retained at each future step.
+
+    curves: label -> ``(S, T)`` retained fractions of S seeds (or ``(T,)`` for one) at
+    t+0.5 ... s; drawn as the mean over seeds with a min-max band where S > 1.
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for label, values in curves.items():
+        values = np.atleast_2d(np.asarray(values, np.float64))
+        times = 0.5 * (np.arange(values.shape[1]) + 1)
+        (line,) = ax.plot(times, 100 * np.nanmean(values, 0), "o-", label=label)
+        if values.shape[0] > 1:
+            ax.fill_between(times, 100 * np.nanmin(values, 0), 100 * np.nanmax(values, 0), color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel("dynamic vehicles retained (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def save_training_figure(workdir) -> pathlib.Path:

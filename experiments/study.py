@@ -36,7 +36,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.eval import metrics
 from dogm_jax.train.predict import trained_predictor
-from experiments import ablation, common, compare_ogm
+from experiments import ablation, common, compare_ogm, plots
 
 TABLE_I = compare_ogm.METHODS  # target: every annotated vehicle
 TABLE_II = ablation.VARIANTS  # target: the perceived vehicles
@@ -225,31 +225,6 @@ def table_lines(units: dict, table: str, methods, metric_columns, seeds) -> list
     return lines
 
 
-def save_retention_curve(path: pathlib.Path, units: dict, seeds, title: str):
-    """Fig. 6: the share of dynamic vehicles retained at each future step (mean over seeds, band: min-max)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    for method in TABLE_I:
-        curves = np.stack([metrics.retention(pooled(units[unit_of("I", method, s)])[1])[metrics.DYNAMIC] for s in seeds])
-        times = 0.5 * (np.arange(curves.shape[1]) + 1)
-        line, = ax.plot(times, 100 * np.nanmean(curves, 0), "o-", label=LABELS[method])
-        if len(seeds) > 1:
-            ax.fill_between(times, 100 * np.nanmin(curves, 0), 100 * np.nanmax(curves, 0), color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("prediction horizon (s)")
-    ax.set_ylabel("dynamic vehicles retained (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dict, seeds, test: SequenceDataset,
                  stage_seconds: dict) -> str:
     keyed = {(t, m, s): units[unit_of(t, m, s)] for t, methods in (("I", TABLE_I), ("II", TABLE_II))
@@ -284,7 +259,10 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
               *[f"| {stage} | {seconds:.0f} |" for stage, seconds in stage_seconds.items()], ""]
     markdown = "\n".join(lines)
     (out / "study.md").write_text(markdown)
-    save_retention_curve(out / "fig6_dynamic_retention.png", units, seeds, f"Fig. 6 ({setup.name}, seeds {list(seeds)})")
+    curves = {LABELS[m]: [metrics.retention(pooled(units[unit_of("I", m, s)])[1])[metrics.DYNAMIC] for s in seeds]
+              for m in TABLE_I}
+    plots.save_retention_curve(out / "fig6_dynamic_retention.png", curves,
+                               f"Fig. 6 ({setup.name}, seeds {list(seeds)}; band: min-max over seeds)")
     return markdown
 
 

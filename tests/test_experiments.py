@@ -43,14 +43,20 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     assert (tiny_setup.out / "fig6_dynamic_retention.png").stat().st_size > 10_000
     units = sorted(p.relative_to(tiny_setup.out / "evals") for p in (tiny_setup.out / "evals").rglob("*.json"))
     assert len(units) == 2 + 2 * len(learned)  # the methods that are not learned once, not per seed
-    # Resuming: nothing is retrained or re-evaluated, and the report is the same.
+    # Resuming: nothing is retrained or re-evaluated, and the report is the same (but for the
+    # wall times: a recomputed unit takes its own).
+    numbers = lambda text: text.split("## Wall time per stage")[0]
+    written = lambda: {p: p.stat().st_mtime_ns for p in (tiny_setup.out / "evals").rglob("*.json")}
+    before = written()
     log.clear()
-    assert study.run(tiny_setup, [0, 1], log=log.append) == markdown
-    assert not any("training " in line or "evaluate" in line for line in log)
+    assert numbers(study.run(tiny_setup, [0, 1], log=log.append)) == numbers(markdown)
+    assert not any("training " in line for line in log) and written() == before
     # A damaged unit is recomputed (and only it).
-    (tiny_setup.out / "evals" / "seed-1" / "tableII" / "dogm.npz").write_bytes(b"broken")
-    assert study.run(tiny_setup, [0, 1], log=log.append) == markdown
+    damaged = tiny_setup.out / "evals" / "seed-1" / "tableII" / "dogm.npz"
+    damaged.write_bytes(b"broken")
+    assert numbers(study.run(tiny_setup, [0, 1], log=log.append)) == numbers(markdown)
     assert not any("training " in line for line in log)
+    assert [p for p, t in written().items() if t != before[p]] == [damaged.with_suffix(".json")]
     with pytest.raises(ConfigError, match="distinct"):
         study.run(tiny_setup, [0, 0])
 

@@ -269,7 +269,7 @@ def read_event_scalars(directory) -> dict[str, list[tuple[int, float]]]:
 
 def test_checkpoint_restores_without_its_dataset_and_logs_reach_tensorboard(tiny_dataset, tmp_path):
     root, _ = tiny_dataset
-    config = experiment(root, max_steps=4)  # 1 step per epoch; the budget stops at step 4 before its validation
+    config = experiment(root, max_steps=4)  # 1 step per epoch; a budget at an epoch's end is validated too
     train(config, tmp_path / "run", log=lambda line: None)
     stored = json.loads((tmp_path / "run" / "config.json").read_text())
     assert stored == config.to_json()
@@ -286,7 +286,7 @@ def test_checkpoint_restores_without_its_dataset_and_logs_reach_tensorboard(tiny
     assert kept == sorted({2, 3, 4} | {int(state.step)})
     scalars = read_event_scalars(tmp_path / "run" / "tensorboard")
     assert [step for step, _ in scalars["train/loss"]] == [1, 2, 3, 4]
-    assert [step for step, _ in scalars["val_loss"]] == [1, 2, 3] and "val_iou_mean" in scalars and "val_pr_auc_mean" in scalars
+    assert [step for step, _ in scalars["val_loss"]] == [1, 2, 3, 4] and "val_iou_mean" in scalars and "val_pr_auc_mean" in scalars
     logged = logged_losses(tmp_path / "run")
     assert [round(v, 5) for _, v in scalars["train/loss"]] == [round(logged[s], 5) for s in (1, 2, 3, 4)]
 

@@ -192,6 +192,10 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
         checkpointer.save(state, {"config": config.to_json(), "epoch": epoch, "batch": batch,
                                   "steps_per_epoch": steps_per_epoch}, metrics)
 
+    if t.max_steps is not None and step >= t.max_steps:  # resumed at (or past) its budget: nothing to train
+        checkpointer.close()
+        metrics_log.close()
+        return {"status": "step budget reached", "step": step, "epoch": record["epoch"], "val": None}
     try:
         with _StopSignal() as stop:
             for epoch in range(record["epoch"], t.epochs):
@@ -217,6 +221,9 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                     # The time limit is a safety cap: its firing is reported (a run cut by it is
                     # not reproducible on another machine).
                     time_up = t.max_seconds is not None and time.perf_counter() - start_time >= t.max_seconds
+                    if steps_done and batch_index + 1 == steps_per_epoch and not (stop.received or time_up):
+                        status = "step budget reached"  # at an epoch's end: validated and saved below
+                        break
                     if stop.received or steps_done or time_up:
                         save(epoch, batch_index + 1)
                         status = (f"stopped by {stop.received}" if stop.received else
@@ -232,6 +239,9 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                 log(f"epoch {epoch + 1}: val loss {val['val_loss']:.4f}, IoU@0.5 {val['val_iou_mean']:.3f}, "
                     f"PR-AUC {val['val_pr_auc_mean']:.3f}")
                 save(epoch + 1, 0, {"val_loss": val["val_loss"]})
+                if status == "step budget reached":
+                    log(f"{status}: checkpoint at step {step}")
+                    return {"status": status, "step": step, "epoch": epoch + 1, "val": val}
         return {"status": status, "step": step, "epoch": t.epochs, "val": val}
     finally:
         checkpointer.close()
