@@ -43,9 +43,15 @@ TABLE_II = ablation.VARIANTS  # target: the perceived vehicles
 NOT_LEARNED = ("persistence", "filter_forecast")
 BASELINES = ("predrnn", "taa_convlstm", "lmc_memory")
 LABELS = {**compare_ogm.LABELS, **ablation.LABELS}
+UNIT_FORMAT = 2  # of the evaluation units (2: with the strict retention counts)
+# A diagnostic beside the paper's retention (p > 0.1): a forecast that spreads a faint haze over
+# the area the post-processing keeps clears 0.1 at every vehicle without locating any.
+STRICT_RETENTION = 0.5
+STRICT_KEY = "retention_dynamic_at_2.5s_strict"  # its metric
 
 # (metric key, header)
 TABLE_I_METRICS = [("soft_iou_mean", "soft-IoU"), ("retention_dynamic_at_2.5s", "dynamic retained @2.5 s"),
+                   (STRICT_KEY, "dynamic retained @2.5 s, p > 0.5 (diagnostic)"),
                    ("retention_static_at_2.5s", "static retained @2.5 s"), ("iou_mean", "IoU@0.5"), ("pr_auc_mean", "PR-AUC")]
 TABLE_II_METRICS = [("iou_mean", "IoU@0.5"), ("pr_auc_mean", "PR-AUC"), ("soft_iou_mean", "soft-IoU")]
 
@@ -65,6 +71,8 @@ CLAIMS = [
      [Comparison("I", "ours_all", b, "soft_iou_mean") for b in BASELINES]),
     ("2. it retains more dynamic vehicles at 2.5 s (Table I)",
      [Comparison("I", "ours_all", b, "retention_dynamic_at_2.5s") for b in BASELINES]),
+    ("2b. (diagnostic, not the paper's rule) it retains more dynamic vehicles at 2.5 s with p > 0.5",
+     [Comparison("I", "ours_all", b, STRICT_KEY) for b in BASELINES]),
     ("3. the map helps: DOGM + Map > DOGM (Table II)",
      [Comparison("II", "dogm_map", "dogm", m) for m in ("iou_mean", "pr_auc_mean")]),
     ("4. semantics help most: DOGM + Semantics > DOGM + Map, the full model best (Table II)",
@@ -90,13 +98,15 @@ def _digest(value) -> str:
 
 
 def save_counts(path: pathlib.Path, per_sequence: tuple, meta: dict):
-    """An evaluation unit: per-sequence counts (``.npz``) and then its meta (``.json``, written last:
-    a unit without it is incomplete)."""
+    """An evaluation unit: per-sequence counts (``.npz``: occupancy, retention at p > 0.1 and at
+    the diagnostic `STRICT_RETENTION`) and then its meta (``.json``, written last: a unit
+    without it is incomplete)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    occupancy, retention = per_sequence
+    occupancy, retention, strict = per_sequence
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **{f"occupancy.{k}": np.asarray(v) for k, v in occupancy._asdict().items()},
-             **{f"retention.{k}": np.asarray(v) for k, v in retention._asdict().items()})
+             **{f"retention.{k}": np.asarray(v) for k, v in retention._asdict().items()},
+             **{f"strict.{k}": np.asarray(v) for k, v in strict._asdict().items()})
     tmp.replace(path.with_suffix(".npz"))
     path.with_suffix(".json").write_text(json.dumps(meta, indent=1))
 
@@ -108,27 +118,29 @@ def load_counts(path: pathlib.Path, key: str, sequences: int) -> tuple | None:
         with np.load(path.with_suffix(".npz")) as data:
             occupancy = metrics.OccupancyCounts(*(data[f"occupancy.{k}"] for k in metrics.OccupancyCounts._fields))
             retention = metrics.RetentionCounts(*(data[f"retention.{k}"] for k in metrics.RetentionCounts._fields))
+            strict = metrics.RetentionCounts(*(data[f"strict.{k}"] for k in metrics.RetentionCounts._fields))
     except (OSError, ValueError, KeyError):
         return None
     if meta.get("key") != key or occupancy.soft_intersection.shape[0] != sequences:
         return None
-    return (occupancy, retention), meta
+    return (occupancy, retention, strict), meta
 
 
 def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDataset, out: pathlib.Path,
                   log=print) -> tuple[tuple, dict]:
     """``(per-sequence counts, meta)`` of ``method`` in ``table`` on the test split (trained
-    first if needed); computed once, then read back."""
+    first if needed); computed once, then read back. The counts: ``(OccupancyCounts,
+    RetentionCounts at p > 0.1, RetentionCounts at STRICT_RETENTION)``."""
     seed = "none" if method in NOT_LEARNED else setup.out.name
     path = out / "evals" / seed / f"table{table}" / method
     dataset_key = test.manifest["splits"]["test"]["shards"]
     if method in NOT_LEARNED:
-        key, trained = _digest([method, dataset_key]), None
+        key, trained = _digest([UNIT_FORMAT, method, dataset_key]), None
     else:
         config = common.variant(setup, method)
         marker = setup.out / "models" / method / "trained.json"
         trained_record = json.loads(marker.read_text()) if marker.is_file() else None
-        key = None if trained_record is None else _digest([method, config.resume_key(), trained_record["step"], dataset_key])
+        key = None if trained_record is None else _digest([UNIT_FORMAT, method, config.resume_key(), trained_record["step"], dataset_key])
         trained = None
     found = load_counts(path, key, len(test)) if key is not None else None
     if found is not None:
@@ -142,11 +154,13 @@ def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDa
         checkpoint, semantic_source, target = trained.checkpoint, "annotations", "perceived"
     if trained is not None:
         record = json.loads((trained.workdir / "trained.json").read_text())
-        key = _digest([method, trained.config.resume_key(), record["step"], dataset_key])
+        key = _digest([UNIT_FORMAT, method, trained.config.resume_key(), record["step"], dataset_key])
     evaluated_from = time.perf_counter()
-    per_sequence, _ = evaluation.sequence_counts(test, predict, batch_size=setup.base.train.batch_size,
-                                                 semantic_source=semantic_source, target=target,
-                                                 progress=common.ProgressBar(f"evaluate {method} (table {table}, {seed})"))
+    counts, _, extra = evaluation.sequence_counts(test, predict, batch_size=setup.base.train.batch_size,
+                                                  semantic_source=semantic_source, target=target,
+                                                  extra_retention_thresholds=(STRICT_RETENTION,),
+                                                  progress=common.ProgressBar(f"evaluate {method} (table {table}, {seed})"))
+    per_sequence = (*counts, extra[STRICT_RETENTION])
     meta = {"key": key, "method": method, "table": table, "seed": seed, "checkpoint": checkpoint,
             "train_seconds": trained.seconds if trained is not None else 0.0,
             "train_status": trained.status if trained is not None else "not learned",
@@ -159,8 +173,11 @@ def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDa
 
 
 def headline(name: str, counts: tuple):
-    """A headline metric (`evaluation.HEADLINES`) of counts with any leading axes."""
-    return evaluation.HEADLINES[name](*counts)
+    """A headline metric (`evaluation.HEADLINES`, or `STRICT_KEY`: dynamic retention at 2.5 s
+    with p > `STRICT_RETENTION`) of a unit's counts with any leading axes."""
+    if name == STRICT_KEY:
+        return metrics.retention(counts[2])[..., metrics.DYNAMIC, -1]
+    return evaluation.HEADLINES[name](counts[0], counts[1])
 
 
 def pooled(per_sequence: tuple) -> tuple:

@@ -73,12 +73,15 @@ def build_config_of(dataset: SequenceDataset) -> build.BuildConfig:
 
 def sequence_counts(dataset: SequenceDataset, predict: Predict, *, batch_size: int = 8,
                     semantic_source: str = "annotations", target: str = "perceived",
-                    progress: Callable[[int, int], None] | None = None) -> tuple[tuple, dict]:
+                    extra_retention_thresholds: tuple[float, ...] = (),
+                    progress: Callable[[int, int], None] | None = None) -> tuple[tuple, dict, dict]:
     """The metric counts of ``predict`` on every sequence of ``dataset`` (in order).
 
-    Returns ``((OccupancyCounts, RetentionCounts), scalars)``: the counts with a leading
+    Returns ``((OccupancyCounts, RetentionCounts), scalars, extra)``: the counts with a leading
     ``(N,)`` axis, one row per sequence (their sums are the pooled counts; `summarize` and
-    `metrics.bootstrap_interval` take them), and the predictor's scalars averaged over sequences.
+    `metrics.bootstrap_interval` take them), the predictor's scalars averaged over sequences,
+    and ``{threshold: RetentionCounts}`` per sequence at each of ``extra_retention_thresholds``
+    (diagnostics beside the paper's p > 0.1).
     progress: called as ``progress(done, total)`` after each batch.
     """
     grid = dataset.network_grid
@@ -92,7 +95,10 @@ def sequence_counts(dataset: SequenceDataset, predict: Predict, *, batch_size: i
         occupancy = metrics.sample_counts(vehicles, batch["y"][:, 1:])
         vehicle_counts = metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
                                                   batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
-        per_sequence.append(jax.device_get((occupancy, vehicle_counts)))
+        extra = {t: metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
+                                             batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid, threshold=t)
+                 for t in extra_retention_thresholds}
+        per_sequence.append(jax.device_get((occupancy, vehicle_counts, extra)))
         n = len(batch["index"])
         for name, value in out.items():
             if name != "vehicles":
@@ -102,8 +108,8 @@ def sequence_counts(dataset: SequenceDataset, predict: Predict, *, batch_size: i
             progress(done, len(dataset))
     if not per_sequence:
         raise ValueError(f"{dataset.root} ({dataset.split}) has no sequences to evaluate")
-    stacked = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *per_sequence)
-    return stacked, {name: total / done for name, total in scalar_sums.items()}
+    occupancy, retention, extra = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *per_sequence)
+    return (occupancy, retention), {name: total / done for name, total in scalar_sums.items()}, extra
 
 
 def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: int = 8,
@@ -113,8 +119,8 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
 
     progress: called as ``progress(done, total)`` after each batch.
     """
-    per_sequence, scalars = sequence_counts(dataset, predict, batch_size=batch_size, semantic_source=semantic_source,
-                                            target=target, progress=progress)
+    per_sequence, scalars, _ = sequence_counts(dataset, predict, batch_size=batch_size, semantic_source=semantic_source,
+                                               target=target, progress=progress)
     return summarize_sequences(per_sequence, scalars)
 
 
