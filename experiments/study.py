@@ -13,8 +13,9 @@ matches its config, checkpoint and dataset. ``<out>/study.md`` is rewritten afte
   (the same resampled sequences for every seed: a resample is a test set);
 - Fig. 6 (``fig6_dynamic_retention.png``): dynamic retention per future step, mean over seeds;
 - one line per claim of the paper (`CLAIMS`) with its verdict on this data: *holds* where every
-  difference it needs has a paired bootstrap interval above 0, *fails* where one is below 0,
-  *not decided* otherwise, each with its margin, interval and the seeds that agree;
+  difference it needs has a paired bootstrap interval above 0 and every seed agrees, *fails*
+  where one has its interval below 0 and every seed against it, *not decided* otherwise, each
+  with its margin, interval and the seeds that agree;
 - the wall time of each stage.
 
 Selection is on ``val`` only (checkpoints); nothing is chosen on ``test``. Needs a dataset with a
@@ -126,6 +127,19 @@ def load_counts(path: pathlib.Path, key: str, sequences: int) -> tuple | None:
     return (occupancy, retention, strict), meta
 
 
+def unit_key(setup: common.Setup, method: str, test: SequenceDataset) -> str | None:
+    """What an evaluation unit's numbers depend on: the unit format, the method, the test shards'
+    checksums and, for a learned method, its config and trained steps (None: not trained yet)."""
+    dataset_key = test.manifest["splits"]["test"]["shards"]
+    if method in NOT_LEARNED:
+        return _digest([UNIT_FORMAT, method, dataset_key])
+    marker = setup.out / "models" / method / "trained.json"
+    if not marker.is_file():
+        return None
+    steps = json.loads(marker.read_text())["step"]
+    return _digest([UNIT_FORMAT, method, common.variant(setup, method).resume_key(), steps, dataset_key])
+
+
 def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDataset, out: pathlib.Path,
                   log=print) -> tuple[tuple, dict]:
     """``(per-sequence counts, meta)`` of ``method`` in ``table`` on the test split (trained
@@ -133,15 +147,7 @@ def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDa
     RetentionCounts at p > 0.1, RetentionCounts at STRICT_RETENTION)``."""
     seed = "none" if method in NOT_LEARNED else setup.out.name
     path = out / "evals" / seed / f"table{table}" / method
-    dataset_key = test.manifest["splits"]["test"]["shards"]
-    if method in NOT_LEARNED:
-        key, trained = _digest([UNIT_FORMAT, method, dataset_key]), None
-    else:
-        config = common.variant(setup, method)
-        marker = setup.out / "models" / method / "trained.json"
-        trained_record = json.loads(marker.read_text()) if marker.is_file() else None
-        key = None if trained_record is None else _digest([UNIT_FORMAT, method, config.resume_key(), trained_record["step"], dataset_key])
-        trained = None
+    key = unit_key(setup, method, test)
     found = load_counts(path, key, len(test)) if key is not None else None
     if found is not None:
         return found
@@ -152,9 +158,7 @@ def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDa
         trained = common.train_or_restore(setup, method, log)
         predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, test.network_grid)
         checkpoint, semantic_source, target = trained.checkpoint, "annotations", "perceived"
-    if trained is not None:
-        record = json.loads((trained.workdir / "trained.json").read_text())
-        key = _digest([UNIT_FORMAT, method, trained.config.resume_key(), record["step"], dataset_key])
+    key = unit_key(setup, method, test)  # (trained now)
     evaluated_from = time.perf_counter()
     counts, _, extra = evaluation.sequence_counts(test, predict, batch_size=setup.base.train.batch_size,
                                                   semantic_source=semantic_source, target=target,
@@ -209,7 +213,11 @@ def compare(units: dict, seeds, c: Comparison) -> dict:
     with np.errstate(invalid="ignore", divide="ignore"):
         low, high = metrics.bootstrap_interval((better, worse), statistic)
     per_seed = seed_values(units, c.table, c.better, seeds, c.metric) - seed_values(units, c.table, c.worse, seeds, c.metric)
-    verdict = "holds" if low > 0 else "fails" if high < 0 else "not decided"
+    # Decided only where the test sequences' interval excludes 0 *and* every seed agrees: the
+    # interval alone holds the seeds fixed, and seeds differ (a 240-step model may or may not
+    # have crossed p = 0.5 yet).
+    verdict = ("holds" if low > 0 and np.all(per_seed > 0) else "fails" if high < 0 and np.all(per_seed < 0)
+               else "not decided")
     return {"comparison": c, "margin": float(np.nanmean(per_seed)), "ci95": (low, high),
             "seeds_agreeing": int(np.sum(per_seed > 0)), "seeds": len(seeds), "verdict": verdict}
 

@@ -23,8 +23,10 @@ def test_notebook_is_committed_without_outputs(path):
 def test_notebooks_execute_at_their_tiny_size(tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
-    # The kernel inherits the environment: the tiny size, outputs under tmp, and the test
-    # session's compilation cache left alone (each kernel compiles for itself).
+    # The kernel inherits the environment: the tiny size, outputs under tmp, and a compilation
+    # cache of the four kernels' own (03 and 04 compile the same model; the test session's
+    # cache is left alone).
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax_cache"))
     monkeypatch.setenv("DOGM_NOTEBOOK_SIZE", "tiny")
     monkeypatch.setenv("DOGM_NOTEBOOK_OUT", str(tmp_path / "notebooks"))
     monkeypatch.setenv("MPLBACKEND", "Agg")
