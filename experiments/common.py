@@ -156,6 +156,12 @@ def ensure_dataset(setup: Setup, log=print, workers: int = 1):
     build_dataset(data, root, progress=progress, workers=workers)
 
 
+def seeded(setup: Setup, seed: int) -> Setup:
+    """The setup of one training seed: its models under ``<out>/seed-<seed>/models/``."""
+    train = dataclasses.replace(setup.base.train, seed=seed)
+    return dataclasses.replace(setup, base=dataclasses.replace(setup.base, train=train), out=setup.out / f"seed-{seed}")
+
+
 def report_split(setup: Setup) -> SequenceDataset:
     """The split the tables report on: ``test`` where the dataset has one (nothing is chosen on
     it: checkpoints are selected on ``val``), else ``val`` (and the tables say so)."""

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import pathlib
 
 import numpy as np
@@ -62,8 +61,7 @@ def run(setups: dict[str, common.Setup], seeds, out: pathlib.Path, log=print) ->
     markdown = ""
     for done, seed in enumerate(seeds):  # seed-major: the report after each seed is balanced
         for train_world, setup in setups.items():
-            seeded = dataclasses.replace(setup, base=dataclasses.replace(setup.base, train=dataclasses.replace(setup.base.train, seed=seed)),
-                                         out=setup.out / f"seed-{seed}")
+            seeded = common.seeded(setup, seed)
             # The last checkpoint of the fixed step budget: nothing is chosen on a split it is scored on.
             trained = common.train_or_restore(seeded, "ours", log, which="latest")
             for eval_world, val in vals.items():

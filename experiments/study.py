@@ -85,12 +85,6 @@ CLAIMS = [
 ]
 
 
-def seeded(setup: common.Setup, seed: int) -> common.Setup:
-    """The setup of one seed: its models under ``<out>/seed-<seed>/models/``."""
-    train = dataclasses.replace(setup.base.train, seed=seed)
-    return dataclasses.replace(setup, base=dataclasses.replace(setup.base, train=train), out=setup.out / f"seed-{seed}")
-
-
 # ----------------------------------------------------------------------------- evaluation units
 
 
@@ -308,7 +302,7 @@ def run(setup: common.Setup, seeds, workers: int = 1, log=print) -> str:
         raise ConfigError(f"{setup.base.dataset_dir} has no test split ({error}); rebuild it with data.num_test_scenes > 0") from None
     units, metas = {}, {}
     for done, seed in enumerate(seeds):
-        seed_setup = seeded(setup, seed)
+        seed_setup = common.seeded(setup, seed)
         for table, methods in (("I", TABLE_I), ("II", TABLE_II)):
             for method in methods:
                 unit = unit_of(table, method, seed)

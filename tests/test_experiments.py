@@ -60,7 +60,7 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     with pytest.raises(ConfigError, match="distinct"):
         study.run(tiny_setup, [0, 0])
 
-    seed0 = study.seeded(tiny_setup, 0)
+    seed0 = common.seeded(tiny_setup, 0)
     log.clear()
     rows, table1 = compare_ogm.run(seed0, log=log.append)
     assert not any("training " in line for line in log)  # seed 0's models, reused
