@@ -78,6 +78,32 @@ def parser(module: str, doc: str) -> argparse.ArgumentParser:
     return parser
 
 
+def add_process_options(parser: argparse.ArgumentParser):
+    """The options of a multi-process run (`dogm_jax.train.distributed`); unset, the environment
+    variables JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID are used, and without
+    them the run is one process."""
+    group = parser.add_argument_group("several processes (JAX's distributed runtime)")
+    group.add_argument("--coordinator-address", metavar="HOST:PORT",
+                       help="process 0's address, the same for every process (env JAX_COORDINATOR_ADDRESS)")
+    group.add_argument("--num-processes", type=int, help="how many processes take part (env JAX_NUM_PROCESSES)")
+    group.add_argument("--process-id", type=int, help="this process's id, 0 .. N-1 (env JAX_PROCESS_ID)")
+    group.add_argument("--cluster", metavar="METHOD",
+                       help="'auto' (or 'slurm', 'ompi', ...): let JAX read the process count, ids and coordinator "
+                            "from the cluster manager's environment")
+    group.add_argument("--heartbeat-timeout", type=int, default=60, metavar="SECONDS",
+                       help="a process silent this long is declared dead and the others stop (default: %(default)s)")
+
+
+def start_processes(args) -> bool:
+    """Join the multi-process run the options of `add_process_options` describe (before any JAX
+    computation); returns whether there are several processes."""
+    from dogm_jax.train import distributed
+
+    group = distributed.group_from(args.coordinator_address, args.num_processes, args.process_id, args.cluster,
+                                   args.heartbeat_timeout)
+    return distributed.initialize(group)
+
+
 def experiment_parser(module: str, doc: str, train_steps: int | None = None) -> argparse.ArgumentParser:
     """The options of the experiment scripts: --config, --set, --out, --train-steps, --train-seconds."""
     p = parser(module, doc)
@@ -88,6 +114,15 @@ def experiment_parser(module: str, doc: str, train_steps: int | None = None) -> 
                    help="a safety cap per model, seconds: training stops there even short of its steps, and the "
                         "tables say so (numbers cut by it depend on the machine)")
     return p
+
+
+def default_workers() -> int:
+    """The cores this process may use (its CPU affinity; the CPU count where that is unknown): the
+    default number of processes that build a dataset."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def use_compilation_cache():

@@ -69,7 +69,7 @@ def main(argv=None):
     args = common.experiment_parser("experiments.demo", __doc__, train_steps=DEMO_STEPS).parse_args(argv)
     setup = common.setup_from_args(args)
     timings, start = {}, time.perf_counter()
-    common.ensure_dataset(setup, workers=2)
+    common.ensure_dataset(setup, workers=common.default_workers())
     timings["simulate + filter + dataset"] = time.perf_counter() - start
     start = time.perf_counter()
     _, table = compare_ogm.run(setup, DEMO_METHODS)

@@ -1,8 +1,8 @@
 """The study that decides the paper's claims: Table I, Table II and the retention curve over seeds.
 
-    python -m experiments.study --config experiments/configs/medium.py --seeds 0 1 2 [--train-steps N] [--workers 2] [--out DIR]
+    python -m experiments.study --config experiments/configs/medium.py --seeds 0 1 2 [--train-steps N] [--num-workers N] [--out DIR]
 
-One command, resumable: the dataset (built with ``--workers`` processes), every learned model of
+One command, resumable: the dataset (built with ``--num-workers`` processes), every learned model of
 every seed (trained by optimiser steps, the same budget for every learned method; its checkpoint
 selected by validation loss) and every evaluation (a method on the **test** split for a seed:
 its per-sequence counts in ``<out>/evals/``) is a unit, skipped when it is done and still
@@ -321,12 +321,13 @@ def run(setup: common.Setup, seeds, workers: int = 1, log=print) -> str:
 def main(argv=None):
     parser = common.experiment_parser("experiments.study", __doc__)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
-    parser.add_argument("--workers", type=int, default=2, help="processes building the dataset (default: %(default)s)")
+    parser.add_argument("--num-workers", type=int, default=common.default_workers(),
+                        help="processes building the dataset (default: the cores this process may use, %(default)s)")
     args = parser.parse_args(argv)
     setup = common.setup_from_args(args)
     if args.out is None:
         setup = dataclasses.replace(setup, out=setup.out / "study")
-    print(run(setup, args.seeds, workers=args.workers))
+    print(run(setup, args.seeds, workers=args.num_workers))
     print(f"report: {setup.out / 'study.md'}")
 
 

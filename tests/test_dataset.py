@@ -10,8 +10,8 @@ import pytest
 from conftest import TINY
 
 from dogm_jax import geometry
-from dogm_jax.data import raster
-from dogm_jax.data.build import box_perceived, build_dataset, window_starts
+from dogm_jax.data import build, raster
+from dogm_jax.data.build import box_perceived, build_dataset, merge_dataset, window_starts
 from dogm_jax.data.frames import boxes_to_frame, world_to_frame
 from dogm_jax.data.loader import DatasetError, SequenceDataset, vehicle_masks
 from dogm_jax.data.schema import FIELDS
@@ -141,6 +141,41 @@ def test_killed_build_resumes_in_parallel_to_the_same_bytes(built, tmp_path):
         build_dataset(TINY, root, workers=0)
 
 
+def shard_bytes(root):
+    return {str(f.relative_to(root)): f.read_bytes() for f in sorted(root.rglob("*.npy"))}
+
+
+def test_build_in_parts_equals_the_serial_build_and_locks_out_a_second_build(built, tmp_path):
+    # Two "machines" (process 0 and 1 of 2) build their fixed, disjoint shards of one folder; the
+    # one that completes the set writes the manifest: shards and manifest equal the serial build's.
+    reference_root, reference = built
+    root = tmp_path / "parts"
+    assert build_dataset(TINY, root, progress=lambda line: None, process_index=1, process_count=2) is None
+    written = sorted(str(p.relative_to(root)) for p in root.glob("*/shard-*"))
+    assert written == ["test/shard-00000", "train/shard-00001"]  # shards 1 and 3 of the build's 4
+    assert not (root / "manifest.json").exists()
+    with pytest.raises(DatasetError, match="cannot be merged: 2 shard"):
+        merge_dataset(TINY, root)
+    # A part of another count would own other shards: refused while this build is unfinished.
+    with pytest.raises(DatasetError, match="being built in 2 parts"):
+        build_dataset(TINY, root, progress=lambda line: None, process_index=0, process_count=3)
+    # A second build of the same part, or a whole build, while a part holds its locks: refused.
+    with build._BuildLock(root, shared=True), build._BuildLock(root, ".build-part-0-of-2.lock"):
+        with pytest.raises(DatasetError, match="being built by another process"):
+            build_dataset(TINY, root, progress=lambda line: None, process_index=0, process_count=2)
+        with pytest.raises(DatasetError, match="being built by another process"):
+            build_dataset(TINY, root, progress=lambda line: None)
+        with pytest.raises(DatasetError, match="being built by another process"):
+            merge_dataset(TINY, root)
+    manifest = build_dataset(TINY, root, progress=lambda line: None, process_index=0, process_count=2)
+    assert manifest == reference and json.loads((root / "manifest.json").read_text()) == reference
+    assert shard_bytes(root) == shard_bytes(reference_root)
+    assert not (root / build.PARTS_FILE).exists()  # finished: any part count may resume it now
+    assert merge_dataset(TINY, root) == reference  # (the merge step alone gives the same manifest)
+    with pytest.raises(ValueError, match="process_index"):
+        build_dataset(TINY, root, process_index=2, process_count=2)
+
+
 def test_different_seed_gives_a_different_dataset(built, tmp_path):
     _, reference = built
     config = dataclasses.replace(TINY, seed=8, num_train_scenes=1, num_val_scenes=0)
@@ -186,6 +221,10 @@ def test_loader_shuffles_deterministically_and_slices_per_process(built):
     halves = [order(ds.batches(1, seed=3, epoch=0, process_index=p, process_count=2, prefetch=0)) for p in (0, 1)]
     assert len(halves[0]) == len(halves[1]) == len(ds) // 2
     assert not set(halves[0]) & set(halves[1])
+    # Process p holds rows p * B/2 ... of every global batch: stacked in process order, the
+    # processes' batches are the one-process batch of B (the same rows on the same devices).
+    global_batches = [order([b]) for b in ds.batches(2, seed=3, epoch=0, prefetch=0)]
+    assert [[a, b] for a, b in zip(*halves)] == global_batches
     # Random access agrees with the batches.
     item = ds[first[0]]
     np.testing.assert_array_equal(next(ds.batches(1, seed=3, epoch=0))["x"][0], item["x"])

@@ -33,6 +33,17 @@ files (memory-mappable for random access) and a ``meta.json`` with counts, per-f
 the shard's statistics. A shard is written to a temporary folder and renamed into place, so a
 half-written shard is never visible; a rerun skips complete shards and so resumes a killed
 build, with the same bytes as an uninterrupted one. ``manifest.json`` is written last.
+
+Several processes: ``workers`` spawned processes on one machine build shards side by side, and
+``process_index`` / ``process_count`` split a build over machines sharing the folder (process ``i``
+builds shards ``i, i + n, ...`` of the build's shard list, a fixed set). Every window's keys and
+random draws come from its scene and window index, so the shards have the same bytes whoever
+builds them. The part that finds every shard complete writes the manifest (`merge_dataset` does
+it on its own). Locks (``fcntl.flock``, released when a process dies, also on NFS v4): a whole
+build holds ``.build.lock`` exclusively; a part holds it shared plus ``.build-part-<i>-of-<n>.lock``
+exclusively, and ``.build-parts.json`` records ``n`` until the manifest is written, so a second
+build of the same folder — the whole, the same part, or parts of another count — fails with a
+clear error instead of writing over the first one's shards.
 """
 
 from __future__ import annotations
@@ -43,6 +54,7 @@ import json
 import os
 import pathlib
 import shutil
+import socket
 from typing import Callable, NamedTuple
 
 import jax
@@ -504,30 +516,53 @@ def write_shard(directory: pathlib.Path, samples: list[dict], meta: dict, shapes
 
 
 class _BuildLock:
-    """An exclusive lock on a dataset folder while it is built (released when the process ends, also when killed)."""
+    """A lock on a dataset folder's lock file ``name`` while it is built: exclusive, or ``shared``
+    (the parts of one build share the folder lock). Released when the process ends, also when killed."""
 
-    def __init__(self, root: pathlib.Path):
-        self.path = root / ".build.lock"
+    def __init__(self, root: pathlib.Path, name: str = ".build.lock", shared: bool = False):
+        self.path, self.shared = root / name, shared
 
     def __enter__(self):
         self._file = open(self.path, "a+")
         try:
-            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(self._file, (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
             self._file.seek(0)
-            holder = self._file.read().strip() or "unknown"
+            holder = self._file.read().strip() or "another process"
             self._file.close()
-            raise DatasetError(f"{self.path.parent} is being built by another process (PID {holder}, lock {self.path}); "
+            raise DatasetError(f"{self.path.parent} is being built by another process ({holder}, lock {self.path}); "
                                "wait for it to finish or build into another folder") from None
-        self._file.seek(0)
-        self._file.truncate()
-        self._file.write(f"{os.getpid()}\n")
-        self._file.flush()
+        if not self.shared:  # (a shared holder must not overwrite the others' names)
+            self._file.seek(0)
+            self._file.truncate()
+            self._file.write(f"PID {os.getpid()} on {socket.gethostname()}\n")
+            self._file.flush()
         return self
 
     def __exit__(self, *exc):
         fcntl.flock(self._file, fcntl.LOCK_UN)
         self._file.close()
+
+
+PARTS_FILE = ".build-parts.json"
+
+
+def _claim_parts(root: pathlib.Path, process_count: int, digest: str):
+    """Record that ``root`` is built in ``process_count`` parts (a build in another number of parts
+    would assign other shards to its processes: refused while this one is unfinished)."""
+    path = root / PARTS_FILE
+    plan = {"process_count": process_count, "config_sha256": digest}
+    try:
+        recorded = json.loads(path.read_text())
+    except FileNotFoundError:
+        recorded = None
+    except ValueError:
+        recorded = {}
+    if recorded is None or recorded.get("config_sha256") != digest:
+        write_json_atomically(path, plan)
+    elif recorded.get("process_count") != process_count:
+        raise DatasetError(f"{root} is being built in {recorded.get('process_count')} parts ({path}); pass "
+                           f"--process-count {recorded.get('process_count')}, or delete {path} if that build was abandoned")
 
 
 def _write_manifest(path: pathlib.Path, manifest: dict):
@@ -538,6 +573,10 @@ def _write_manifest(path: pathlib.Path, manifest: dict):
                            "(complete shards are kept)") from None
 
 
+def _refusal(reason: str, root: pathlib.Path) -> DatasetError:
+    return DatasetError(f"{reason}; build into a new folder, or pass --force (force=True) to rebuild what differs in {root}")
+
+
 def _mismatch(what: str, recorded: dict | None, config_json: dict) -> str:
     if not recorded:
         return f"{what} records no config (built by an older dogm_jax)"
@@ -546,12 +585,14 @@ def _mismatch(what: str, recorded: dict | None, config_json: dict) -> str:
 
 
 def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = print,
-                  max_new_shards: int | None = None, force: bool = False, workers: int = 1) -> dict | None:
-    """Build (or resume building) the dataset of ``config`` under ``root``.
+                  max_new_shards: int | None = None, force: bool = False, workers: int = 1,
+                  process_index: int = 0, process_count: int = 1) -> dict | None:
+    """Build (or resume building) the dataset of ``config`` under ``root`` (or this process's part of it).
 
     Resuming reuses complete shards only if they record this config (its digest); a folder that
     holds shards or a manifest of another config is refused, naming what differs, unless
-    ``force`` (those are then rebuilt). One build at a time holds the folder's lock.
+    ``force`` (those are then rebuilt). One build at a time holds the folder's lock (see the
+    module docstring for builds in parts).
 
     Args:
       progress: called with one line per finished shard.
@@ -561,22 +602,69 @@ def build_dataset(config: BuildConfig, root, progress: Callable[[str], None] = p
       workers: processes that build shards side by side (spawned, each with its own scene
         source; every window's keys and random draws come from its scene and window index, so
         the shards have the same bytes as a serial build's).
+      process_index, process_count: build only shards ``process_index, process_index +
+        process_count, ...`` of the shard list (one part of a build spread over machines that
+        share ``root``); the part that completes the set writes the manifest.
     Returns:
-      The manifest (also written to ``root/manifest.json``), or None if stopped early.
+      The manifest (also written to ``root/manifest.json``), or None if stopped early or if
+      other parts' shards are still missing.
     """
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"build_dataset: workers must be an integer >= 1, got {workers!r}")
+    if not (isinstance(process_count, int) and isinstance(process_index, int) and 0 <= process_index < process_count):
+        raise ValueError(f"build_dataset: needs 0 <= process_index < process_count, got {process_index!r} of "
+                         f"{process_count!r}")
     root = pathlib.Path(root)
     root.mkdir(parents=True, exist_ok=True)
+    if process_count == 1:
+        with _BuildLock(root):
+            return _build_locked(config, root, progress, max_new_shards, force, workers, 0, 1)
+    with _BuildLock(root, shared=True), _BuildLock(root, f".build-part-{process_index}-of-{process_count}.lock"):
+        return _build_locked(config, root, progress, max_new_shards, force, workers, process_index, process_count)
+
+
+def merge_dataset(config: BuildConfig, root) -> dict:
+    """Write the manifest of a dataset built in parts once every shard is complete (what the
+    last part does by itself); `DatasetError` lists the shards still missing."""
+    root = pathlib.Path(root)
     with _BuildLock(root):
-        return _build_locked(config, root, progress, max_new_shards, force, workers)
+        source = make_source(config)
+        splits = split_scenes(config, source)
+        digest = config_sha256(json.loads(config.to_json()))
+        metas, missing = _complete_shards(config, root, split_shards(config, splits), digest, force=False)
+        if missing:
+            names = ", ".join(f"{split}/shard-{i:05d}" for split, i, _ in missing[:8])
+            raise DatasetError(f"{root} cannot be merged: {len(missing)} shard(s) missing or incomplete ({names}"
+                               f"{' ...' if len(missing) > 8 else ''}); build them (rerun the parts that own them)")
+        return _write_dataset_manifest(config, root, splits, metas)
 
 
-def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_shards, force, workers) -> dict | None:
+def _complete_shards(config: BuildConfig, root: pathlib.Path, shards, digest: str, force: bool, progress=None):
+    """``(metas, missing)``: the metas of the complete shards of this config among ``shards``
+    (keyed ``(split, index)``) and the ``(split, index, scenes)`` still to build. A complete shard
+    of another config is refused unless ``force`` (then it is rebuilt)."""
+    config_json = json.loads(config.to_json())
+    metas, missing = {}, []
+    for split, shard_index, group in shards:
+        directory = root / split / f"shard-{shard_index:05d}"
+        meta = _shard_complete(directory)
+        if meta is not None and meta.get("config_sha256") != digest:
+            if not force:
+                raise _refusal(_mismatch(f"shard {directory}", meta.get("config"), config_json), root)
+            meta = None  # rebuilt
+        if meta is None:
+            missing.append((split, shard_index, group))
+        else:
+            metas[split, shard_index] = meta
+            if progress is not None:
+                progress(f"[{split}] shard {shard_index} already complete: {meta['count']} sequences")
+    return metas, missing
+
+
+def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_shards, force, workers,
+                  process_index: int, process_count: int) -> dict | None:
     config_json = json.loads(config.to_json())
     digest = config_sha256(config_json)
-    refuse = lambda reason: DatasetError(f"{reason}; build into a new folder, or pass --force (force=True) to rebuild "
-                                         f"what differs in {root}")
     manifest_path = root / "manifest.json"
     if manifest_path.exists():
         try:
@@ -586,26 +674,22 @@ def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_sha
             existing, same = {}, False
         if not same:
             if not force:
-                raise refuse(_mismatch(f"{root}", existing.get("config") if isinstance(existing, dict) else None, config_json))
+                raise _refusal(_mismatch(f"{root}", existing.get("config") if isinstance(existing, dict) else None,
+                                         config_json), root)
             manifest_path.unlink()
-    for stale in [*root.glob("*/.tmp-*"), *root.glob(".tmp-*")]:  # half-written shards / manifests of a killed build
-        shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
     source = make_source(config)
     splits = split_scenes(config, source)
+    all_shards = split_shards(config, splits)
+    mine = all_shards[process_index::process_count]
+    if process_count > 1:
+        _claim_parts(root, process_count, digest)
+    # Half-written shards (and manifests) of a killed build: a part removes only its own shards'.
+    stale = [*root.glob("*/.tmp-*"), *root.glob(".tmp-*")] if process_count == 1 else [
+        path for split, i, _ in mine for path in (root / split).glob(f".tmp-shard-{i:05d}-*")]
+    for path in stale:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
     all_names = list(source.scene_names())
-    metas, missing = {}, []
-    for split, shard_index, group in split_shards(config, splits):
-        directory = root / split / f"shard-{shard_index:05d}"
-        meta = _shard_complete(directory)
-        if meta is not None and meta.get("config_sha256") != digest:
-            if not force:
-                raise refuse(_mismatch(f"shard {directory}", meta.get("config"), config_json))
-            meta = None  # rebuilt below
-        if meta is None:
-            missing.append((split, shard_index, group))
-        else:
-            metas[split, shard_index] = meta
-            progress(f"[{split}] shard {shard_index} already complete: {meta['count']} sequences")
+    metas, missing = _complete_shards(config, root, mine, digest, force, progress)
     todo = missing if max_new_shards is None else missing[:max_new_shards]
     jobs = [(split, i, group, [all_names.index(name) for name in group]) for split, i, group in todo]
     if workers > 1 and len(jobs) > 1:
@@ -626,6 +710,18 @@ def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_sha
             progress(f"[{split}] shard {i} written: {len(group)} scenes, {meta['count']} sequences")
     if len(todo) < len(missing):
         return None
+    if process_count > 1:  # the other parts' shards: complete, or the manifest waits for them
+        others = [shard for shard in all_shards if shard not in mine]
+        other_metas, others_missing = _complete_shards(config, root, others, digest, force=False)
+        if others_missing:  # (the part that completes the set, or `merge_dataset`, writes it)
+            return None
+        metas.update(other_metas)
+    return _write_dataset_manifest(config, root, splits, metas)
+
+
+def _write_dataset_manifest(config: BuildConfig, root: pathlib.Path, splits: dict, metas: dict) -> dict:
+    """Write ``root/manifest.json`` from every shard's meta (keyed ``(split, index)``) and return it."""
+    config_json = json.loads(config.to_json())
     manifest = {"schema_version": SCHEMA_VERSION, "config": config_json,
                 "fields": {k: {"dtype": d, "encoding": e} for k, (d, e) in FIELDS.items()},
                 "network_grid": dataclasses.asdict(config.network_grid), "splits": {}}
@@ -637,7 +733,8 @@ def _build_locked(config: BuildConfig, root: pathlib.Path, progress, max_new_sha
                 shards.append({"name": f"shard-{i:05d}", "count": meta["count"], "files": meta["files"]})
         manifest["splits"][split] = {"scenes": names, "sequences": total.sequences, "shards": shards,
                                      "stats": dataclasses.asdict(total), "summary": total.summary()}
-    _write_manifest(manifest_path, manifest)
+    _write_manifest(root / "manifest.json", manifest)
+    (root / PARTS_FILE).unlink(missing_ok=True)  # a finished build: any part count may rebuild or resume it
     return manifest
 
 

@@ -9,8 +9,8 @@
 Shards are memory-mapped, and each is checked against the manifest's SHA-256 the first time it
 is opened (``verify=True``), so a corrupt or truncated file fails with its name instead of
 feeding garbage to training. For multi-host data parallelism pass ``process_index`` and
-``process_count`` (``jax.process_index()``, ``jax.process_count()``): each process reads a
-disjoint, equally long slice of the same epoch permutation.
+``process_count`` (``jax.process_index()``, ``jax.process_count()``): each process reads its own
+rows of every global batch of the same epoch permutation (`SequenceDataset.batches`).
 """
 
 from __future__ import annotations
@@ -199,9 +199,14 @@ class SequenceDataset:
         """Iterate over batches of decoded sequences (see `decode`), stacked on a leading axis,
         plus ``index`` ``(B,)``: the sequences' positions in the split.
 
-        The order is a permutation drawn from ``(seed, epoch)`` (identity if not ``shuffle``);
-        process ``p`` of ``n`` takes positions ``p, p + n, ...`` of it, truncated so that every
-        process gets the same number of batches. ``prefetch`` batches are prepared by a
+        The order is a permutation drawn from ``(seed, epoch)`` (identity if not ``shuffle``),
+        cut into global batches of ``batch_size * process_count`` sequences; process ``p`` of
+        ``n`` takes rows ``p * batch_size ... (p + 1) * batch_size - 1`` of each (``batch_size`` is
+        the per-process size). The global batch is then the same, in the same order, whatever the
+        number of processes: stacked in process order it is the one-process batch of
+        ``batch_size * n``, so the training step sees the same rows on the same devices.
+        ``drop_remainder`` (global batches) keeps every process at the same number of batches; without
+        it the last global batch is split as far as it goes. ``prefetch`` batches are prepared by a
         background thread. ``skip`` drops the first batches of the epoch without reading them (a
         resumed run continues mid-epoch).
         """
@@ -209,10 +214,11 @@ class SequenceDataset:
             raise ValueError(f"batches needs batch_size >= 1 and 0 <= process_index < process_count, got "
                              f"{batch_size}, {process_index}, {process_count}")
         order = np.random.default_rng([seed, epoch]).permutation(len(self)) if shuffle else np.arange(len(self))
-        per_process = len(order) // process_count
-        mine = order[process_index::process_count][:per_process]
-        stop = (len(mine) // batch_size) * batch_size if drop_remainder else len(mine)
-        chunks = [mine[i : i + batch_size] for i in range(0, stop, batch_size)][skip:]
+        global_size = batch_size * process_count
+        stop = (len(order) // global_size) * global_size if drop_remainder else len(order)
+        mine = slice(process_index * batch_size, (process_index + 1) * batch_size)
+        chunks = [order[i : i + global_size][mine] for i in range(0, stop, global_size)][skip:]
+        chunks = [chunk for chunk in chunks if len(chunk)]
 
         def make(chunk):
             items = [decode(self.raw(int(i)), semantic_source, target) for i in chunk]

@@ -12,6 +12,7 @@ import json
 import os
 import pathlib
 import re
+import socket
 
 from dogm_jax.errors import DogmError
 
@@ -56,7 +57,8 @@ def write_json_atomically(path: pathlib.Path, data, **dumps_options):
     so a reader never sees a half-written file; on failure the temporary file is removed and the
     `OSError` re-raised."""
     path = pathlib.Path(path)
-    tmp = path.parent / f".tmp-{path.name}-{os.getpid()}"
+    # (unique per process and machine: parts of a build on several machines may write the same file)
+    tmp = path.parent / f".tmp-{path.name}-{socket.gethostname()}-{os.getpid()}"
     try:
         tmp.write_text(json.dumps(data, **dumps_options))
     except OSError:

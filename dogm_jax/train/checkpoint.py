@@ -16,6 +16,10 @@ line and the next candidate is used (for ``latest``: the newest older one; for `
 best, then the newest); if none is valid, `CheckpointError` says so. A checkpoint whose checksums
 were never written (the process died between its commit and the next save) is restored as
 unverified.
+
+Several processes: every process calls `Checkpointer.save` / `restore` at the same steps (orbax
+saves one copy, each array written once by the process that holds it, into a folder all of them
+see); only process 0 writes the checksums, every process verifies them on restore.
 """
 
 from __future__ import annotations
@@ -72,7 +76,8 @@ class Checkpointer:
                 return
             self.manager.delete(step)  # ... but now it comes with the metrics that rank it (or it was damaged)
             self._damaged.discard(step)
-            (self.checksums / f"{step}.json").unlink(missing_ok=True)
+            if jax.process_index() == 0:
+                (self.checksums / f"{step}.json").unlink(missing_ok=True)
         args = ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record))
         self.manager.save(step, args=args, metrics={k: float(v) for k, v in metrics.items()} if ranked else None, force=True)
 
@@ -86,6 +91,8 @@ class Checkpointer:
         return {str(p.relative_to(root)): p for p in sorted(root.rglob("*")) if p.is_file()}
 
     def _seal(self):
+        if jax.process_index() != 0:  # one writer (process 0) for a folder every process shares
+            return
         self.checksums.mkdir(parents=True, exist_ok=True)
         steps = set(self.manager.all_steps())
         for path in self.checksums.glob("*.json"):

@@ -10,6 +10,16 @@ exactly: the state holds step and RNG, the record the data position. The step's 
 the device between log steps (no host sync per step: JAX dispatches ahead). SIGINT / SIGTERM
 finish the current step, save and return; a non-finite loss stops with `NonFiniteLossError`,
 keeping the last good checkpoint. Figures of a run: ``experiments/plots.py``.
+
+Several processes (`dogm_jax.train.distributed`, initialized before this is called): the same
+function runs on every process. The mesh spans every process's devices, each process reads its
+rows of each global batch (``batch_size`` stays the global size), orbax saves one checkpoint
+with every process taking part, and only process 0 writes the config, the metrics and the log
+lines. A stop signal or the time cap seen by any process stops all of them at the same step.
+Each process validates on the whole validation split (the same numbers everywhere: the
+checkpoints' ranking must agree). A run resumes on another number of processes as long as the
+global ``batch_size`` divides by the number of devices; the data position is counted in global
+batches.
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.eval.evaluate import run_evaluation
 from dogm_jax.models import family_of
 from dogm_jax.models.losses import LossConfig
+from dogm_jax.train import distributed
 from dogm_jax.train import step as steps
 from dogm_jax.train.checkpoint import Checkpointer
 from dogm_jax.train.predict import make_eval_fn, trained_predictor
@@ -90,12 +101,21 @@ def restore_trained(config: ExperimentConfig, workdir, which: str = "best"):
     graphdef, state = steps.create_state(config.model, make_tx(t, steps_per_epoch=1), t.seed)
     checkpointer = Checkpointer(workdir)
     try:
-        state, record = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state), which)
+        state, record = checkpointer.restore(_abstract(state), which)
     finally:
         checkpointer.close()
     if resume_key(record["config"]) != config.resume_key():
         raise ConfigError(f"{workdir} holds checkpoints of another config; pass the config they were trained with")
     return graphdef, state, record
+
+
+def _abstract(state, mesh=None):
+    """The restore target of a state: its shapes, dtypes and where the arrays go (replicated over
+    ``mesh``, else on this process's first device). Orbax needs the placement: a checkpoint that
+    several processes saved does not restore into one process without it."""
+    sharding = (steps.NamedSharding(mesh, steps.PartitionSpec()) if mesh is not None
+                else jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), state)
 
 
 class MetricsLog:
@@ -141,8 +161,11 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     """Train (or resume training) in ``workdir``. Returns ``{"status", "step", "epoch", "val"}``."""
     t = config.train
     workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    write_config_json(config, workdir)
+    primary = distributed.is_primary()
+    log = log if primary else (lambda line: None)
+    if primary:
+        workdir.mkdir(parents=True, exist_ok=True)
+        write_config_json(config, workdir)
     train_set = SequenceDataset(config.dataset_dir, "train")
     val_set = SequenceDataset(config.dataset_dir, "val")
     for split in (train_set, val_set):  # every shard checked now, not an epoch later
@@ -150,35 +173,38 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     steps_per_epoch = len(train_set) // t.batch_size
     if steps_per_epoch == 0:
         raise ConfigError(f"the train split has {len(train_set)} sequences, fewer than batch_size {t.batch_size}")
+    devices, processes = jax.device_count(), jax.process_count()
+    if t.batch_size % devices:
+        raise ConfigError(f"batch_size {t.batch_size} must be divisible by the {devices} devices"
+                          + (f" of the {processes} processes" if processes > 1 else ""))
     tx = make_tx(t, steps_per_epoch)
     graphdef, state = steps.create_state(config.model, tx, t.seed)
+    mesh = steps.data_mesh() if devices > 1 else None
     checkpointer = Checkpointer(workdir, keep_latest=t.keep_checkpoints, log=log)
     record = {"config": config.to_json(), "epoch": 0, "batch": 0}
     if checkpointer.latest_step() is not None:
-        state, saved = checkpointer.restore(jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state))
+        state, saved = checkpointer.restore(_abstract(state, mesh))
         if resume_key(saved["config"]) != config.resume_key():
             raise ConfigError(f"{workdir} holds checkpoints of another config; use a new work directory")
         record = saved
         log(f"resumed from step {int(state.step)} (epoch {record['epoch']}, batch {record['batch']})")
 
-    devices = jax.device_count()
-    if devices > 1:
-        if t.batch_size % devices:
-            raise ConfigError(f"batch_size {t.batch_size} must be divisible by the {devices} devices")
-        mesh = steps.data_mesh()
+    if mesh is not None:
         step_fn = steps.sharded_train_step(graphdef, tx, config.model, mesh, _loss_config(t))
         state = steps.replicate(state, mesh)
-        place = lambda b: steps.shard_batch(b, mesh)
+        place = lambda b: steps.shard_batch(b, mesh)  # this process's rows -> the global batch
     else:
         step_fn = steps.jit_train_step(graphdef, tx, config.model, _loss_config(t))
         place = lambda b: b
     eval_fn = make_eval_fn(graphdef, config.model, _loss_config(t))
     keys = family_of(config.model).batch_keys
     step = int(state.step)  # tracked on the host from here: reading state.step would wait for the device
-    metrics_log = MetricsLog(workdir, step, log)
+    metrics_log = MetricsLog(workdir, step, log) if primary else None
     start_time = time.perf_counter()
     status, val = "finished", None
     first_bad_step = jnp.asarray(-1)  # on the device: the first step whose loss was not finite
+    if mesh is not None:
+        first_bad_step = steps.replicate(first_bad_step, mesh)  # beside the (global) loss
 
     def check_finite(epoch):
         bad = int(first_bad_step)
@@ -194,26 +220,29 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
 
     if t.max_steps is not None and step >= t.max_steps:  # resumed at (or past) its budget: nothing to train
         checkpointer.close()
-        metrics_log.close()
+        if metrics_log is not None:
+            metrics_log.close()
         return {"status": "step budget reached", "step": step, "epoch": record["epoch"], "val": None}
     try:
         with _StopSignal() as stop:
             for epoch in range(record["epoch"], t.epochs):
                 skip = record["batch"] if epoch == record["epoch"] else 0
                 window_start, window_samples = time.perf_counter(), 0
-                batches = train_set.batches(t.batch_size, seed=t.seed, epoch=epoch, skip=skip,
-                                            semantic_source=t.semantic_source, target=t.target)
+                batches = train_set.batches(t.batch_size // processes, seed=t.seed, epoch=epoch, skip=skip,
+                                            semantic_source=t.semantic_source, target=t.target,
+                                            process_index=jax.process_index(), process_count=processes)
                 for batch_index, batch in enumerate(batches, start=skip):
                     model_batch = place({k: batch[k] for k in keys})
                     state, metrics = step_fn(state, model_batch)
                     step += 1
                     first_bad_step = jnp.where((first_bad_step < 0) & ~jnp.isfinite(metrics["loss"]), step, first_bad_step)
-                    window_samples += len(batch["index"])
+                    window_samples += len(batch["index"]) * processes
                     if step % t.log_every_steps == 0:
                         check_finite(epoch)
                         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
                         rate = window_samples / max(time.perf_counter() - window_start, 1e-9)
-                        metrics_log.write({"step": step, "epoch": epoch, **metrics, "samples_per_s": rate})
+                        if primary:
+                            metrics_log.write({"step": step, "epoch": epoch, **metrics, "samples_per_s": rate})
                         parts = " ".join(f"{k} {v:.4f}" for k, v in metrics.items() if k not in ("loss", "grad_norm"))
                         log(f"epoch {epoch + 1}/{t.epochs} step {step} loss {metrics['loss']:.4f} ({parts}) {rate:.1f} samples/s")
                         window_start, window_samples = time.perf_counter(), 0
@@ -221,6 +250,9 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                     # The time limit is a safety cap: its firing is reported (a run cut by it is
                     # not reproducible on another machine).
                     time_up = t.max_seconds is not None and time.perf_counter() - start_time >= t.max_seconds
+                    # Every process stops at the same step (the others would wait in the next collective).
+                    if distributed.agree_any(bool(stop.received) or time_up) and not (stop.received or time_up):
+                        stop.received = "another process (a signal or its time cap)"
                     if steps_done and batch_index + 1 == steps_per_epoch and not (stop.received or time_up):
                         status = "step budget reached"  # at an epoch's end: validated and saved below
                         break
@@ -235,7 +267,8 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                 check_finite(epoch)
                 # Evaluated from a host copy: the validation batches are not sharded.
                 val = evaluate(jax.device_get(state) if devices > 1 else state, graphdef, val_set, config, eval_fn)
-                metrics_log.write({"step": step, "epoch": epoch + 1, **val})
+                if primary:
+                    metrics_log.write({"step": step, "epoch": epoch + 1, **val})
                 log(f"epoch {epoch + 1}: val loss {val['val_loss']:.4f}, IoU@0.5 {val['val_iou_mean']:.3f}, "
                     f"PR-AUC {val['val_pr_auc_mean']:.3f}")
                 save(epoch + 1, 0, {"val_loss": val["val_loss"]})
@@ -245,4 +278,5 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
         return {"status": status, "step": step, "epoch": t.epochs, "val": val}
     finally:
         checkpointer.close()
-        metrics_log.close()
+        if metrics_log is not None:
+            metrics_log.close()

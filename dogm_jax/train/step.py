@@ -15,10 +15,11 @@ devices): the loss is a mean over the global batch, the model has no batch stati
 (GroupNorm), and each sample's latent noise is drawn from the step key folded with the sample's
 ``index`` (its position in the dataset), not from its position in a device's shard.
 
-Multi-host: call ``jax.distributed.initialize()`` first on every host, build the mesh over
-``jax.devices()`` (all hosts), give each process its slice of every global batch
+Several processes (`dogm_jax.train.distributed`): after ``jax.distributed.initialize`` the mesh is
+over ``jax.devices()`` (every process's), each process reads its own rows of every global batch
 (``SequenceDataset.batches(process_index=jax.process_index(), process_count=jax.process_count())``)
-and assemble the global array with ``jax.make_array_from_process_local_data(batch_sharding, local)``.
+and `shard_batch` assembles the global array from them; the same sharded step then runs
+unchanged, XLA's all-reduce crossing processes.
 """
 
 from __future__ import annotations
@@ -60,11 +61,18 @@ def make_optimizer(learning_rate: float, *, grad_clip: float | None = None, weig
 
 
 def create_state(model_config, tx: optax.GradientTransformation, seed: int):
-    """``(graphdef, TrainState)``: a freshly initialised model (from ``seed``) and optimizer."""
-    params_key, train_key = jax.random.split(jax.random.key(seed))
-    model = build_model(model_config, rngs=nnx.Rngs(params=params_key))
-    graphdef, params = nnx.split(model, nnx.Param)
-    state = TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jax.random.key_data(train_key))
+    """``(graphdef, TrainState)``: a freshly initialised model (from ``seed``) and optimizer.
+
+    One compiled program draws every parameter (initialising op by op compiles a small program
+    per parameter shape: seconds of start-up for each training process)."""
+
+    def init(key):
+        params_key, train_key = jax.random.split(key)
+        graphdef, params = nnx.split(build_model(model_config, rngs=nnx.Rngs(params=params_key)), nnx.Param)
+        return graphdef, TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jax.random.key_data(train_key))
+
+    graphdef, _ = nnx.eval_shape(lambda: init(jax.random.key(seed)))  # the structure, nothing computed
+    state = jax.jit(lambda key: init(key)[1])(jax.random.key(seed))
     return graphdef, state
 
 
@@ -144,5 +152,8 @@ def replicate(tree, mesh: Mesh):
 
 
 def shard_batch(batch: dict, mesh: Mesh):
-    """Put a global batch on the mesh, split along the leading (batch) axis."""
-    return jax.device_put(batch, NamedSharding(mesh, PartitionSpec("data")))
+    """The global batch on the mesh, split along the leading (batch) axis, from this process's rows
+    of it (one process: the whole batch). Every process passes its ``(B / processes, ...)`` rows;
+    the global batch is them stacked in process order."""
+    sharding = NamedSharding(mesh, PartitionSpec("data"))
+    return jax.tree.map(lambda rows: jax.make_array_from_process_local_data(sharding, np.asarray(rows)), batch)

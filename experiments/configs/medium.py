@@ -3,7 +3,7 @@
 Data: 240 simulated scenes of 12 s of the default world (the quick config's scene types),
 3 windows each: 480 train / 120 val / 120 test sequences (the quick config: 48 / 16 / 16);
 everything else as the quick config (60 x 60 m at 0.2 m, 64 x 64 network grid). Build it with
-both cores: ``python -m experiments.make_dataset --config experiments/configs/medium.py --workers 2``.
+both cores: ``python -m experiments.make_dataset --config experiments/configs/medium.py --num-workers 2``.
 Training: 240 optimiser steps per model (3 epochs of 80 steps), the same for every learned
 method; checkpoints chosen by validation loss.
 
