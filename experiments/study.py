@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.data.loader import DatasetError, SequenceDataset
 from dogm_jax.errors import ConfigError
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.eval import metrics
@@ -178,13 +178,9 @@ def headline(name: str, counts: tuple):
     return evaluation.HEADLINES[name](counts[0], counts[1])
 
 
-def pooled(per_sequence: tuple) -> tuple:
-    return tuple(type(part)(*(np.asarray(leaf).sum(0) for leaf in part)) for part in per_sequence)
-
-
 def seed_values(units: dict, table: str, method: str, seeds, name: str) -> np.ndarray:
     """``(S,)`` the metric of each seed (pooled over the test sequences)."""
-    return np.asarray([float(headline(name, pooled(units[table, method, s]))) for s in seeds])
+    return np.asarray([float(headline(name, evaluation.pool(units[table, method, s]))) for s in seeds])
 
 
 def seed_mean_interval(per_seed: list[tuple], name: str, seed: int = 0) -> tuple[float, float]:
@@ -236,7 +232,7 @@ def table_lines(units: dict, table: str, methods, metric_columns, seeds) -> list
         per_seed = [units[unit_of(table, method, s)] for s in seeds]
         cells = []
         for name, _ in metric_columns:
-            values = np.asarray([float(headline(name, pooled(u))) for u in per_seed])
+            values = np.asarray([float(headline(name, evaluation.pool(u))) for u in per_seed])
             low, high = seed_mean_interval(per_seed, name)
             std = f"{np.nanstd(values, ddof=1):.3f}" if len(values) > 1 else "-"
             cells += [f"{np.nanmean(values):.3f} ± {std}", f"[{low:.3f}, {high:.3f}]"]
@@ -278,7 +274,7 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
               *[f"| {stage} | {seconds:.0f} |" for stage, seconds in stage_seconds.items()], ""]
     markdown = "\n".join(lines)
     (out / "study.md").write_text(markdown)
-    curves = {LABELS[m]: [metrics.retention(pooled(units[unit_of("I", m, s)])[1])[metrics.DYNAMIC] for s in seeds]
+    curves = {LABELS[m]: [metrics.retention(evaluation.pool(units[unit_of("I", m, s)])[1])[metrics.DYNAMIC] for s in seeds]
               for m in TABLE_I}
     plots.save_retention_curve(out / "fig6_dynamic_retention.png", curves,
                                f"Fig. 6 ({setup.name}, seeds {list(seeds)}; band: min-max over seeds)")
@@ -298,7 +294,7 @@ def run(setup: common.Setup, seeds, workers: int = 1, log=print) -> str:
                      time.perf_counter() - start}
     try:
         test = SequenceDataset(setup.base.dataset_dir, "test")
-    except Exception as error:  # a dataset built without a test split
+    except DatasetError as error:  # a dataset built without a test split
         raise ConfigError(f"{setup.base.dataset_dir} has no test split ({error}); rebuild it with data.num_test_scenes > 0") from None
     units, metas = {}, {}
     for done, seed in enumerate(seeds):

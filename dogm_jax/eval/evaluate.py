@@ -93,11 +93,11 @@ def sequence_counts(dataset: SequenceDataset, predict: Predict, *, batch_size: i
         out = predict(batch)
         vehicles = out["vehicles"]
         occupancy = metrics.sample_counts(vehicles, batch["y"][:, 1:])
-        vehicle_counts = metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
-                                                  batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid)
-        extra = {t: metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
-                                             batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid, threshold=t)
-                 for t in extra_retention_thresholds}
+        retention = {t: metrics.sample_retention(vehicles, batch["vehicle_box"][:, :, 1:], batch["vehicle_present"][:, :, 1:],
+                                                 batch["vehicle_perceived"], batch["vehicle_dynamic"], grid=grid, threshold=t)
+                     for t in dict.fromkeys((metrics.RETENTION_THRESHOLD, *extra_retention_thresholds))}
+        vehicle_counts = retention[metrics.RETENTION_THRESHOLD]  # the paper's p > 0.1
+        extra = {t: retention[t] for t in extra_retention_thresholds}
         per_sequence.append(jax.device_get((occupancy, vehicle_counts, extra)))
         n = len(batch["index"])
         for name, value in out.items():
@@ -124,10 +124,15 @@ def run_evaluation(dataset: SequenceDataset, predict: Predict, *, batch_size: in
     return summarize_sequences(per_sequence, scalars)
 
 
+def pool(per_sequence: tuple) -> tuple:
+    """Per-sequence counts (each a counts tuple with a leading ``(N,)`` axis) summed over the sequences."""
+    return tuple(type(part)(*(np.asarray(leaf).sum(0) for leaf in part)) for part in per_sequence)
+
+
 def summarize_sequences(per_sequence: tuple, scalars: dict | None = None) -> dict:
     """`summarize` of per-sequence counts (`sequence_counts`): pooled over the sequences, with the
     bootstrap intervals and per-sequence means."""
-    counts, kept = (type(part)(*(leaf.sum(0) for leaf in part)) for part in per_sequence)
+    counts, kept = pool(per_sequence)
     return summarize(counts, kept, scalars or {}, int(per_sequence[0][0].shape[0]), per_sequence)
 
 
