@@ -1,5 +1,11 @@
 """What the experiment scripts share: options, model variants, train-or-reuse, evaluation rows, tables.
 
+Several processes: the scripts that train (demo, study, compare_ogm, ablation, figures,
+postprocess_figure) take the options of `add_process_options` and then run as N processes
+unchanged: every process runs the whole script (training together, evaluating the same numbers
+on its own), whether a model must be trained is decided by process 0 for all, and only process 0
+writes files and prints (`is_primary`).
+
 Every script takes ``--config FILE`` (default: `DEFAULT_CONFIG`, the quick CPU size), any number of
 ``--set FIELD=VALUE`` overrides (`dogm_jax.config.apply_overrides`) and ``--out DIR``. A config
 file's ``get_config()`` is the forecaster's `ExperimentConfig` (dataset, model, training) and its
@@ -29,6 +35,7 @@ from dogm_jax.errors import ConfigError, DogmError
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.models.ogm import KINDS as OGM_KINDS
 from dogm_jax.models.ogm import OGMConfig
+from dogm_jax.train import distributed
 from dogm_jax.train.loop import restore_trained, train
 from experiments import plots
 
@@ -43,6 +50,8 @@ class ProgressBar:
         self.label, self.start, self.last_decile = label, time.perf_counter(), -1
 
     def __call__(self, done: int, total: int):
+        if not is_primary():  # (several processes: process 0 shows the progress)
+            return
         fraction = done / max(total, 1)
         text = f"{self.label} [{'#' * int(30 * fraction):<30}] {done}/{total} {time.perf_counter() - self.start:.0f} s"
         if sys.stderr.isatty():
@@ -96,12 +105,17 @@ def add_process_options(parser: argparse.ArgumentParser):
 
 def start_processes(args) -> bool:
     """Join the multi-process run the options of `add_process_options` describe (before any JAX
-    computation); returns whether there are several processes."""
-    from dogm_jax.train import distributed
-
+    computation); returns whether there are several processes. Every process but 0 prints
+    nothing from here on (its standard output goes to /dev/null; errors still reach stderr)."""
     group = distributed.group_from(args.coordinator_address, args.num_processes, args.process_id, args.cluster,
                                    args.heartbeat_timeout)
-    return distributed.initialize(group)
+    several = distributed.initialize(group)
+    if not distributed.is_primary():
+        sys.stdout = open(os.devnull, "w")
+    return several
+
+
+is_primary = distributed.is_primary  # whether this process writes the files and prints (process 0)
 
 
 def experiment_parser(module: str, doc: str, train_steps: int | None = None) -> argparse.ArgumentParser:
@@ -113,6 +127,7 @@ def experiment_parser(module: str, doc: str, train_steps: int | None = None) -> 
     p.add_argument("--train-seconds", type=float, default=None,
                    help="a safety cap per model, seconds: training stops there even short of its steps, and the "
                         "tables say so (numbers cut by it depend on the machine)")
+    add_process_options(p)
     return p
 
 
@@ -135,9 +150,11 @@ def use_compilation_cache():
 def setup_from_args(args) -> "Setup":
     """The `Setup` of parsed `experiment_parser` options (the effective config is written to
     ``<out>/config.json``); turns on the compilation cache."""
-    use_compilation_cache()
     setup = load_setup(args.config, args.out, args.train_seconds, args.train_steps, args.overrides)
-    write_config_json(setup.base, setup.out)
+    start_processes(args)
+    use_compilation_cache()
+    if is_primary():
+        write_config_json(setup.base, setup.out)
     return setup
 
 
@@ -177,6 +194,9 @@ def ensure_dataset(setup: Setup, log=print, workers: int = 1):
     root = pathlib.Path(setup.base.dataset_dir)
     if (root / "manifest.json").is_file():
         return
+    if jax.process_count() > 1:
+        raise ConfigError(f"no dataset at {root}: build it before a multi-process run "
+                          f"(python -m experiments.make_dataset --config {setup.config_path})")
     data = setup.base.data
     counts = (data.num_train_scenes, data.num_val_scenes, data.num_test_scenes)
     shards = sum(-(-n // data.scenes_per_shard) for n in counts)
@@ -271,14 +291,18 @@ def train_or_restore(setup: Setup, name: str, log=print, which: str = "best") ->
             raise ConfigError(f"{workdir} holds {name} trained to {done.get('max_steps') or 'all its epochs'} steps, more "
                               f"than the budget of {t.max_steps or 'the epochs'}; delete it or use another --out")
         done = None  # trained on below, from its latest checkpoint
-    if done is None:
+    # Several processes train together or not at all: process 0's files decide for every process.
+    if distributed.agree_with_primary(done is None):
         log(f"training {name} (budget: {t.epochs} epochs, {t.max_steps} steps, cap {t.max_seconds} s) in {workdir} ...")
         start = time.perf_counter()
         result = train(config, workdir, log=lambda line: log(f"  [{name}] {line}"))
-        plots.save_training_figure(workdir)
         done = {"resume_key": config.resume_key(), "status": result["status"], "step": result["step"],
                 "max_steps": t.max_steps, "max_seconds": t.max_seconds, "seconds": time.perf_counter() - start}
-        marker.write_text(json.dumps(done, indent=1))
+        if is_primary():
+            plots.save_training_figure(workdir)
+            marker.write_text(json.dumps(done, indent=1))
+    elif done is None:  # (this process read the marker before process 0 had written it)
+        done = json.loads(marker.read_text())
     graphdef, state, _ = restore_trained(config, workdir, which)
     if done["status"] == "time cap reached":
         log(f"note: {name} was cut by the time cap at step {done['step']} of {t.max_steps or 'its epochs'}")
@@ -313,6 +337,8 @@ def write_tables(workdir: pathlib.Path, stem: str, rows: list[dict], columns: li
     lines += [f"- {row['method']}: checkpoint {row['checkpoint']}; config {row['config']}; dataset {row['dataset']}"
               for row in rows]
     markdown = "\n".join(lines) + "\n"
+    if not is_primary():
+        return markdown
     (workdir / f"{stem}.md").write_text(markdown)
     flat = [{k: (json.dumps(v) if isinstance(v, list) else v) for k, v in row.items()} for row in rows]
     keys = list(dict.fromkeys(k for row in flat for k in row))

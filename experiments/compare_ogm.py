@@ -68,8 +68,9 @@ def run(setup: common.Setup, methods=METHODS, log=print) -> tuple[list[dict], st
     out = setup.out / "compare_ogm"
     title = f"Table I on the simulated world ({setup.name} config, {len(split)} {split.split} sequences)"
     markdown = common.write_tables(out, "table1", rows, COLUMNS, title)
-    plots.save_retention_curve(out / "fig6_dynamic_retention.png", {row["method"]: row["retention_dynamic"] for row in rows},
-                               f"Fig. 6 ({setup.name} config, simulated world)")
+    if common.is_primary():
+        plots.save_retention_curve(out / "fig6_dynamic_retention.png", {row["method"]: row["retention_dynamic"] for row in rows},
+                                   f"Fig. 6 ({setup.name} config, simulated world)")
     return rows, markdown
 
 

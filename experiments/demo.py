@@ -61,7 +61,8 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
         f"`python -m experiments.ablation` ({', '.join(ablation.LABELS.values())}).",
     ]
     path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
+    if common.is_primary():
+        path.write_text("\n".join(lines) + "\n")
     return path
 
 

@@ -48,8 +48,10 @@ def run(setup: common.Setup, sequences=None, samples: int = 3, seed: int = 0, lo
         futures = sample_futures(model, x, map_image, jax.random.key(seed + index), samples)[:, 0]
         name, first = val.window(index)
         path = out / f"fig4_seq{index}.png"
-        viz.save_forecast_figure(path, val.network_grid, sample, mean, list(futures),
-                                 title=f"{val.split} sequence {index} ({name}, frames {first}-{first + 9}); model {trained.checkpoint}")
+        if common.is_primary():
+            viz.save_forecast_figure(path, val.network_grid, sample, mean, list(futures),
+                                     title=f"{val.split} sequence {index} ({name}, frames {first}-{first + 9}); "
+                                           f"model {trained.checkpoint}")
         paths.append(path)
     return paths
 

@@ -55,9 +55,10 @@ def run(setup: common.Setup, method: str = "persistence", sequence: int | None =
     out = setup.out / "figures"
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"fig5_postprocess_seq{index}.png"
-    viz.save_postprocess_figure(path, grid, occupied, {name: np.asarray(mask)[0, k] for name, mask in rules.items()},
-                                np.where(keep, occupied, 0.0), np.asarray(batch["y"])[0, step].reshape(occupied.shape),
-                                title=f"Fig. 5: {method} at t+{0.5 * step:.1f} s, {split.split} sequence {index}")
+    if common.is_primary():
+        viz.save_postprocess_figure(path, grid, occupied, {name: np.asarray(mask)[0, k] for name, mask in rules.items()},
+                                    np.where(keep, occupied, 0.0), np.asarray(batch["y"])[0, step].reshape(occupied.shape),
+                                    title=f"Fig. 5: {method} at t+{0.5 * step:.1f} s, {split.split} sequence {index}")
     return path
 
 

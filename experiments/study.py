@@ -163,7 +163,8 @@ def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDa
             "train_seconds": trained.seconds if trained is not None else 0.0,
             "train_status": trained.status if trained is not None else "not learned",
             "eval_seconds": time.perf_counter() - evaluated_from}
-    save_counts(path, per_sequence, meta)
+    if common.is_primary():
+        save_counts(path, per_sequence, meta)
     return per_sequence, meta
 
 
@@ -273,6 +274,8 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
               "## Wall time per stage", "", "| stage | seconds |", "|---|---:|",
               *[f"| {stage} | {seconds:.0f} |" for stage, seconds in stage_seconds.items()], ""]
     markdown = "\n".join(lines)
+    if not common.is_primary():
+        return markdown
     (out / "study.md").write_text(markdown)
     curves = {LABELS[m]: [metrics.retention(evaluation.pool(units[unit_of("I", m, s)])[1])[metrics.DYNAMIC] for s in seeds]
               for m in TABLE_I}

@@ -5,6 +5,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -197,19 +198,35 @@ def logged_losses(workdir):
     return {r["step"]: r["loss"] for r in map(json.loads, lines) if "loss" in r}
 
 
-def test_stop_restore_continue_equals_training_straight(tiny_dataset, tmp_path):
+@pytest.fixture(scope="module")
+def straight_run(tiny_dataset, tmp_path_factory):
+    """A run trained straight to step 6 (read only: the reference of the resume tests)."""
+    root, _ = tiny_dataset
+    workdir = tmp_path_factory.mktemp("straight") / "run"
+    assert train(experiment(root, max_steps=6), workdir, log=lambda line: None)["step"] == 6
+    return workdir
+
+
+@pytest.fixture(scope="module")
+def four_step_run(tiny_dataset, tmp_path_factory):
+    """A run stopped at its budget of 4 steps (copy it before changing it)."""
+    root, _ = tiny_dataset
+    workdir = tmp_path_factory.mktemp("four") / "run"
+    assert train(experiment(root, max_steps=4), workdir, log=lambda line: None)["step"] == 4
+    return workdir
+
+
+def test_stop_restore_continue_equals_training_straight(tiny_dataset, straight_run, tmp_path):
     root, _ = tiny_dataset
     straight = experiment(root, max_steps=6)
-    result = train(straight, tmp_path / "straight", log=lambda line: None)
-    assert result["step"] == 6
     part = tmp_path / "parts"
     assert train(experiment(root, max_steps=3), part, log=lambda line: None)["step"] == 3  # stopped
     assert train(experiment(root, max_steps=6), part, log=lambda line: None)["step"] == 6  # resumed
-    a, record_a = final_params(tmp_path / "straight", straight)
+    a, record_a = final_params(straight_run, straight)
     b, record_b = final_params(part, straight)
     assert int(a.step) == int(b.step) == 6 and record_a["epoch"] == record_b["epoch"]
     assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
-    assert logged_losses(tmp_path / "straight") == logged_losses(part)
+    assert logged_losses(straight_run) == logged_losses(part)
 
 
 def test_sigint_saves_a_checkpoint_and_stops(tiny_dataset, tmp_path):
@@ -316,11 +333,12 @@ def largest_file(step_dir: pathlib.Path) -> pathlib.Path:
 
 
 @pytest.mark.parametrize("damage", ["flipped byte", "truncated", "metadata deleted"])
-def test_a_damaged_latest_checkpoint_is_reported_and_the_newest_valid_one_used(tiny_dataset, tmp_path, damage):
+def test_a_damaged_latest_checkpoint_is_reported_and_the_newest_valid_one_used(tiny_dataset, four_step_run, straight_run,
+                                                                            tmp_path, damage):
     root, _ = tiny_dataset
     config = experiment(root, max_steps=4)
     run = tmp_path / "run"
-    train(config, run, log=lambda line: None)
+    shutil.copytree(four_step_run, run)
     step_dir = run / "checkpoints" / "4"
     if damage == "flipped byte":
         damage_flip(largest_file(step_dir))
@@ -343,10 +361,8 @@ def test_a_damaged_latest_checkpoint_is_reported_and_the_newest_valid_one_used(t
     log = []
     train(experiment(root, max_steps=6), run, log=log.append)
     assert any("restored step 3 instead" in line for line in log) and any("resumed from step 3" in line for line in log)
-    straight = tmp_path / "straight"
-    train(experiment(root, max_steps=6), straight, log=lambda line: None)
     a, _ = final_params(run, config)
-    b, _ = final_params(straight, config)
+    b, _ = final_params(straight_run, config)
     assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     steps_logged = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()
                     if "loss" in json.loads(line)]

@@ -138,6 +138,16 @@ def is_primary() -> bool:
     return jax.process_index() == 0
 
 
+def agree_with_primary(flag: bool) -> bool:
+    """Process 0's ``flag`` on every process (a decision taken from files that process 0 writes,
+    e.g. whether a model is trained yet, must be the same everywhere)."""
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax.experimental import multihost_utils
+
+    return bool(multihost_utils.broadcast_one_to_all(jax.numpy.asarray(int(bool(flag)))))
+
+
 def agree_any(flag: bool) -> bool:
     """True on every process if ``flag`` is true on any (a stop signal or a time cap seen by one
     process stops all at the same step, instead of leaving the others waiting in a collective)."""
