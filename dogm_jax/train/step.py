@@ -61,18 +61,11 @@ def make_optimizer(learning_rate: float, *, grad_clip: float | None = None, weig
 
 
 def create_state(model_config, tx: optax.GradientTransformation, seed: int):
-    """``(graphdef, TrainState)``: a freshly initialised model (from ``seed``) and optimizer.
-
-    One compiled program draws every parameter (initialising op by op compiles a small program
-    per parameter shape: seconds of start-up for each training process)."""
-
-    def init(key):
-        params_key, train_key = jax.random.split(key)
-        graphdef, params = nnx.split(build_model(model_config, rngs=nnx.Rngs(params=params_key)), nnx.Param)
-        return graphdef, TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jax.random.key_data(train_key))
-
-    graphdef, _ = nnx.eval_shape(lambda: init(jax.random.key(seed)))  # the structure, nothing computed
-    state = jax.jit(lambda key: init(key)[1])(jax.random.key(seed))
+    """``(graphdef, TrainState)``: a freshly initialised model (from ``seed``) and optimizer."""
+    params_key, train_key = jax.random.split(jax.random.key(seed))
+    model = build_model(model_config, rngs=nnx.Rngs(params=params_key))
+    graphdef, params = nnx.split(model, nnx.Param)
+    state = TrainState(params, tx.init(params), jnp.zeros((), jnp.int32), jax.random.key_data(train_key))
     return graphdef, state
 
 
