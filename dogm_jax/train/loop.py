@@ -114,7 +114,7 @@ def _abstract(state, mesh=None):
     ``mesh``, else on this process's first device). Orbax needs the placement: a checkpoint that
     several processes saved does not restore into one process without it."""
     sharding = (steps.NamedSharding(mesh, steps.PartitionSpec()) if mesh is not None
-                else jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
+                else jax.sharding.make_single_device_sharding(jax.local_devices()[0]))
     return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), state)
 
 
