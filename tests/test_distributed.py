@@ -106,6 +106,8 @@ def config_file(tiny_dataset, tmp_path_factory):
     return path
 
 
+@pytest.mark.skipif(jax.__version_info__ >= (0, 11), reason="jax >= 0.11: a resumed multi-process run hangs in its "
+                    "first step (seen with jax 0.12.1 / orbax 0.12.13); the trainer refuses it with a clear error")
 def test_multi_process_training_equals_one_process(config_file, tmp_path):
     config = load_experiment(str(config_file), [])
     chain = tmp_path / "chain"
