@@ -22,7 +22,6 @@ import sys
 from dogm_jax.config import load_experiment
 from dogm_jax.data.build import build_dataset
 from dogm_jax.errors import ConfigError
-from dogm_jax.train import distributed
 from dogm_jax.train.loop import NonFiniteLossError, train
 from experiments import common, plots
 
@@ -47,7 +46,7 @@ def main(argv=None):
     except NonFiniteLossError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(1)
-    if not distributed.is_primary():
+    if not common.is_primary():
         return
     figure = plots.save_training_figure(workdir)
     val = result["val"]

@@ -198,22 +198,24 @@ def logged_losses(workdir):
     return {r["step"]: r["loss"] for r in map(json.loads, lines) if "loss" in r}
 
 
+def trained_run(tiny_dataset, tmp_path_factory, steps: int) -> pathlib.Path:
+    """The work directory of a run trained to its budget of ``steps``."""
+    root, _ = tiny_dataset
+    workdir = tmp_path_factory.mktemp(f"run-{steps}") / "run"
+    assert train(experiment(root, max_steps=steps), workdir, log=lambda line: None)["step"] == steps
+    return workdir
+
+
 @pytest.fixture(scope="module")
 def straight_run(tiny_dataset, tmp_path_factory):
     """A run trained straight to step 6 (read only: the reference of the resume tests)."""
-    root, _ = tiny_dataset
-    workdir = tmp_path_factory.mktemp("straight") / "run"
-    assert train(experiment(root, max_steps=6), workdir, log=lambda line: None)["step"] == 6
-    return workdir
+    return trained_run(tiny_dataset, tmp_path_factory, 6)
 
 
 @pytest.fixture(scope="module")
 def four_step_run(tiny_dataset, tmp_path_factory):
     """A run stopped at its budget of 4 steps (copy it before changing it)."""
-    root, _ = tiny_dataset
-    workdir = tmp_path_factory.mktemp("four") / "run"
-    assert train(experiment(root, max_steps=4), workdir, log=lambda line: None)["step"] == 4
-    return workdir
+    return trained_run(tiny_dataset, tmp_path_factory, 4)
 
 
 def test_stop_restore_continue_equals_training_straight(tiny_dataset, straight_run, tmp_path):
