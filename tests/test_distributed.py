@@ -52,7 +52,8 @@ def free_port() -> int:
 
 def environment(devices: int) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
-    # The session's compilation cache (conftest): the runs below compile the same programs.
+    # The session's compilation cache (conftest): the one-process runs below compile the same
+    # programs. The 2-process runs must leave it alone (`distributed.initialize` turns it off).
     env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
     env["JAX_PLATFORMS"] = "cpu"
     if devices > 1:
@@ -106,11 +107,12 @@ def config_file(tiny_dataset, tmp_path_factory):
     return path
 
 
-@pytest.mark.skipif(jax.__version_info__ >= (0, 11), reason="jax >= 0.11: a resumed multi-process run hangs in its "
-                    "first step (seen with jax 0.12.1 / orbax 0.12.13); the trainer refuses it with a clear error")
 def test_multi_process_training_equals_one_process(config_file, tmp_path):
     config = load_experiment(str(config_file), [])
     chain = tmp_path / "chain"
+
+    cache = pathlib.Path(jax.config.jax_compilation_cache_dir)
+    cached_before = set(os.listdir(cache))
 
     # 1. Two processes; the second is killed once the first checkpoint has committed.
     first, second = launch_two(config_file, chain)
@@ -134,6 +136,9 @@ def test_multi_process_training_equals_one_process(config_file, tmp_path):
         assert code == 0, err[-3000:]
     assert "resumed from step" in results[0][1] and "step budget reached at step 3" in results[0][1]
     assert "step" not in results[1][1]  # process 1 logs nothing (gloo's own line aside): process 0 reports
+    # No program cached by the 2-process runs: a rerun whose process 0 loaded the train step from
+    # the cache while process 1 compiled it hung in its first all-reduce (jax 0.12.1).
+    assert set(os.listdir(cache)) == cached_before
 
     # 3. One process with two devices continues the 2-process checkpoint to the end.
     assert f"finished at step {STEPS}" in run_one(config_file, chain, 2)

@@ -124,6 +124,11 @@ def initialize(group: ProcessGroup) -> bool:
     # CPU devices of several processes talk through gloo (XLA's default CPU backend has no
     # cross-process collectives). Harmless where the devices are GPUs.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # No persistent compilation cache: JAX writes it from process 0 only, so process 0 alone
+    # would load a program that the others compile afresh, and with jax 0.12 the loaded and the
+    # fresh executable do not meet in their collectives (a resumed run hung in its first step).
+    # The others compile anyway, so the slowest process, which the run waits for, loses nothing.
+    jax.config.update("jax_enable_compilation_cache", False)
     jax.distributed.initialize(
         coordinator_address=group.coordinator_address, num_processes=group.num_processes, process_id=group.process_id,
         cluster_detection_method=None if group.cluster in (None, "auto") else group.cluster,

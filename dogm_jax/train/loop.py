@@ -183,12 +183,6 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     checkpointer = Checkpointer(workdir, keep_latest=t.keep_checkpoints, log=log)
     record = {"config": config.to_json(), "epoch": 0, "batch": 0}
     if checkpointer.latest_step() is not None:
-        if processes > 1 and jax.__version_info__ >= (0, 11):
-            checkpointer.close()
-            # Seen 2026-12-18 with jax 0.12.1 / orbax 0.12.13: a resumed multi-process run waits
-            # forever in its first step. A clear error instead of a hang.
-            raise ConfigError(f"resuming a multi-process run hangs with jax {jax.__version__} (known issue: see the README, "
-                              f"'Several processes and machines'); resume {workdir} on one process, or use jax 0.10.2")
         state, saved = checkpointer.restore(_abstract(state, mesh))
         if resume_key(saved["config"]) != config.resume_key():
             raise ConfigError(f"{workdir} holds checkpoints of another config; use a new work directory")
