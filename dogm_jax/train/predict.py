@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 
 import jax
+from flax import nnx
 
 from dogm_jax.eval.evaluate import Predict
 from dogm_jax.grid import GridSpec
@@ -32,5 +33,31 @@ def trained_predictor(model_config, graphdef, state: steps.TrainState, grid: Gri
     def predict(batch):
         probabilities, parts = eval_fn(state, {k: batch[k] for k in family.batch_keys})
         return {"vehicles": family.vehicles(probabilities, batch, grid), "loss": parts["loss"]}
+
+    return predict
+
+
+def sampled_predictor(model_config, graphdef, state: steps.TrainState, grid: GridSpec, num_samples: int = 10,
+                      seed: int = 0) -> Predict:
+    """A trained forecaster as a predictor of ``num_samples`` sampled futures: ``{"samples": (K, B,
+    n_future, h, w)}``, the latent drawn from the present distribution. Sample ``k`` of a sequence
+    uses the noise stream of ``(seed, k, batch["index"])``, so it does not depend on the batching."""
+    family = family_of(model_config)
+    if not family.has_latent:
+        raise ValueError(f"a {family.name} model has no latent to sample; use trained_predictor")
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    key = jax.random.key(seed)
+
+    @jax.jit
+    def sample(params, model_batch, k):
+        noise = steps.sample_noise(jax.random.fold_in(key, k), model_batch["index"], family.noise_dim(model_config))
+        outputs = nnx.merge(graphdef, params)(model_batch["x"], model_batch["map"], mode="sample", noise=noise)
+        return jax.nn.sigmoid(outputs["logits"])
+
+    def predict(batch):
+        model_batch = {k: batch[k] for k in family.batch_keys}
+        return {"samples": jax.numpy.stack([family.vehicles(sample(state.params, model_batch, k), batch, grid)
+                                            for k in range(num_samples)])}
 
     return predict
