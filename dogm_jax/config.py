@@ -41,6 +41,8 @@ class TrainConfig:
 
     max_steps / max_seconds: stop (with a checkpoint) after this many steps in total / seconds in
     this run, whichever comes first; None = no limit.
+    kl_free_bits: the forecaster's KL free bits, nats per latent dimension (0: the paper's loss;
+      `dogm_jax.models.losses.forecast_loss`).
     """
 
     batch_size: int = 6
@@ -53,6 +55,7 @@ class TrainConfig:
     pos_weight: float = 5.0
     lambda_bce: float = 1.0
     lambda_kl: float = 0.005
+    kl_free_bits: float = 0.0
     semantic_source: str = "annotations"
     target: str = "perceived"
     seed: int = 0
@@ -67,7 +70,7 @@ class TrainConfig:
         check_fields(self, {
             "batch_size": integer(1), "epochs": integer(1), "learning_rate": positive, "schedule": one_of(*SCHEDULES),
             "warmup_steps": integer(0), "grad_clip": optional(positive), "weight_decay": number(0), "pos_weight": positive,
-            "lambda_bce": number(0), "lambda_kl": number(0), "semantic_source": one_of(*SEMANTIC_SOURCES),
+            "lambda_bce": number(0), "lambda_kl": number(0), "kl_free_bits": number(0), "semantic_source": one_of(*SEMANTIC_SOURCES),
             "target": one_of(*TARGETS), "seed": integer(0), "log_every_steps": integer(1),
             "checkpoint_every_steps": integer(1), "keep_checkpoints": integer(1), "max_steps": optional(integer(1)),
             "max_seconds": optional(positive)})
@@ -122,7 +125,9 @@ def resume_key(config_json: dict) -> dict:
     # The data part goes through `config_from_json`, so a checkpoint written before a BuildConfig
     # field was added still matches (the field takes its default).
     data = json.loads(config_from_json(config_json["data"]).to_json())
-    train = {k: v for k, v in config_json["train"].items() if k not in _BOOKKEEPING}
+    # Likewise the train part: a field added since takes its default.
+    defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
+    train = {k: v for k, v in {**defaults, **config_json["train"]}.items() if k not in _BOOKKEEPING}
     return {k: v for k, v in dict(config_json, data=data, train=train).items() if k != "dataset_dir"}
 
 

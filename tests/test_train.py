@@ -97,6 +97,19 @@ def test_loss_matches_a_hand_computation_and_kl_is_non_negative():
         assert float(losses.gaussian_kl(a, b, c, d)) >= 0
     assert float(losses.gaussian_kl(a, b, a, b)) == pytest.approx(0.0, abs=1e-6)
 
+    # Free bits: each dimension's KL counts as at least that many nats in the loss; the reported
+    # KL stays the plain one, and the gradient of a dimension under the floor is 0.
+    per_dim = np.ravel(ls_p - ls_f - 0.5 + (np.exp(2 * ls_f) + (mu_f - mu_p) ** 2) / (2 * np.exp(2 * ls_p)))
+    floor = (per_dim.min() + per_dim.max()) / 2  # one dimension under it, one above
+    total_fb, parts_fb = losses.forecast_loss(outputs, targets, pos_weight=5.0, lambda_bce=1.0, lambda_kl=0.005,
+                                              kl_free_bits=float(floor))
+    assert float(total_fb) == pytest.approx(by_hand + 0.005 * (floor + per_dim.max()), rel=1e-5)
+    assert float(parts_fb["kl"]) == pytest.approx(kl_hand, rel=1e-5)
+    low = int(np.argmin(per_dim))
+    grad = jax.grad(lambda mu: losses.forecast_loss({**outputs, "future_mu": mu}, targets, kl_free_bits=float(floor))[0])(
+        jnp.asarray(mu_f, jnp.float32))
+    assert float(grad[0, low]) == 0.0 and float(grad[0, 1 - low]) != 0.0
+
 
 def test_gradients_are_finite_and_a_tiny_batch_is_overfit():
     tx = optax.adam(3e-3)

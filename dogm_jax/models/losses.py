@@ -19,19 +19,34 @@ def weighted_bce(logits, targets, pos_weight: float = 5.0):
     return -jnp.mean(pos_weight * targets * jax.nn.log_sigmoid(logits) + (1.0 - targets) * jax.nn.log_sigmoid(-logits))
 
 
+def gaussian_kl_per_dim(mu_f, log_sigma_f, mu_p, log_sigma_p):
+    """``(D,)`` KL(N(mu_f, sigma_f) || N(mu_p, sigma_p)) of each latent dimension of diagonal
+    Gaussians ``(B, D)``, averaged over B."""
+    var_f, var_p = jnp.exp(2.0 * log_sigma_f), jnp.exp(2.0 * log_sigma_p)
+    kl = log_sigma_p - log_sigma_f - 0.5 + (var_f + (mu_f - mu_p) ** 2) / (2.0 * var_p)
+    return jnp.mean(kl, axis=0)
+
+
 def gaussian_kl(mu_f, log_sigma_f, mu_p, log_sigma_p):
     """KL(N(mu_f, sigma_f) || N(mu_p, sigma_p)) for diagonal Gaussians ``(B, D)``: summed over D,
     averaged over B (FIERY's form, no stop-gradient)."""
-    var_f, var_p = jnp.exp(2.0 * log_sigma_f), jnp.exp(2.0 * log_sigma_p)
-    kl = log_sigma_p - log_sigma_f - 0.5 + (var_f + (mu_f - mu_p) ** 2) / (2.0 * var_p)
-    return jnp.mean(jnp.sum(kl, axis=-1))
+    return jnp.sum(gaussian_kl_per_dim(mu_f, log_sigma_f, mu_p, log_sigma_p))
 
 
-def forecast_loss(outputs: dict, targets, *, pos_weight: float = 5.0, lambda_bce: float = 1.0, lambda_kl: float = 0.005):
-    """``(loss, {"bce", "kl"})`` for the model's outputs (see `Forecaster.__call__`) and targets."""
+def forecast_loss(outputs: dict, targets, *, pos_weight: float = 5.0, lambda_bce: float = 1.0, lambda_kl: float = 0.005,
+                  kl_free_bits: float = 0.0):
+    """``(loss, {"bce", "kl"})`` for the model's outputs (see `Forecaster.__call__`) and targets.
+
+    kl_free_bits: "free bits" (Kingma et al. 2016): each latent dimension's batch-mean KL enters
+      the loss as ``max(kl_free_bits, KL_d)``, so the optimiser gains nothing by pushing a
+      dimension's KL below that many nats: a guard against posterior collapse. 0 = the paper's
+      loss. The reported ``kl`` is the plain KL either way.
+    """
     bce = weighted_bce(outputs["logits"], targets, pos_weight)
-    kl = gaussian_kl(outputs["future_mu"], outputs["future_log_sigma"], outputs["present_mu"], outputs["present_log_sigma"])
-    return lambda_bce * bce + lambda_kl * kl, {"bce": bce, "kl": kl}
+    per_dim = gaussian_kl_per_dim(outputs["future_mu"], outputs["future_log_sigma"], outputs["present_mu"],
+                                  outputs["present_log_sigma"])
+    penalty = jnp.sum(jnp.maximum(per_dim, kl_free_bits)) if kl_free_bits > 0 else jnp.sum(per_dim)
+    return lambda_bce * bce + lambda_kl * penalty, {"bce": bce, "kl": jnp.sum(per_dim)}
 
 
 def frame_error(probabilities, targets, objective: str):
@@ -74,8 +89,10 @@ def ogm_loss(outputs: dict, future_dogm, *, objective: str, decouple_weight: flo
 
 
 class LossConfig(NamedTuple):
-    """The loss weights: BCE positive weight, lambda_b and lambda_k (the paper's 5, 1, 0.005)."""
+    """The loss weights: BCE positive weight, lambda_b and lambda_k (the paper's 5, 1, 0.005), and
+    the forecaster's KL free bits per latent dimension (0: the paper's; see `forecast_loss`)."""
 
     pos_weight: float = 5.0
     lambda_bce: float = 1.0
     lambda_kl: float = 0.005
+    kl_free_bits: float = 0.0
