@@ -12,7 +12,15 @@ from test_train import TINY_MODEL
 from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.build import build_dataset
 from dogm_jax.data.loader import SequenceDataset
-from dogm_jax.eval.traffic_stats import TRAFFIC_FIELDS, dataset_step_s, markdown_table, traffic_statistics, window_traffic
+from dogm_jax.eval.traffic_stats import (
+    MANEUVERS,
+    TRAFFIC_FIELDS,
+    dataset_step_s,
+    maneuvers,
+    markdown_table,
+    traffic_statistics,
+    window_traffic,
+)
 from dogm_jax.models.ogm import OGMConfig
 from experiments import common, cross_world, traffic_stats
 
@@ -54,6 +62,7 @@ def test_traffic_statistics_of_hand_made_sequences():
     a = hand_made([(1, 1, (4.0, 2.0), 5.0), (1, 0, (4.5, 1.8), 0.0), (0, 1, (10.0, 2.5), 6.0)], ego_step_m=4.0, junction=1)
     b = hand_made([(1, 1, (12.0, 2.5), 10.0), (1, 1, (4.0, 2.0), None)], ego_step_m=1.0, junction=0)
     figures, speeds = window_traffic(a, step_s=0.5)
+    assert len(figures.pop("maneuver")) == 0  # nobody present at 2.5 s
     # Only perceived vehicles count: 2 of them, one moving (the unperceived truck is left out).
     assert figures == {"perceived": 2, "moving": 1, "moving_area_m2": 8.0, "ego_speed_mps": 8.0, "at_junction": True}
     assert np.allclose(speeds, [10.0, 0.0])
@@ -65,6 +74,27 @@ def test_traffic_statistics_of_hand_made_sequences():
     assert summary["vehicle_speed_p50"] == pytest.approx(10.0)  # speeds 10, 0, 20 (b's second left)
     table = markdown_table({"a+b": summary})
     assert "| perceived vehicles moving at t | 0.75 |" in table and "| windows at a junction | 0.50 |" in table
+
+
+def test_maneuvers_by_hand():
+    # Five vehicles over 6 target times, heading along +x at t: straight on, a right-angle turn, a
+    # lane change (3.5 m sideways, same heading), a slight bend (15°, 1 m sideways), and one that
+    # has left by the last target time; plus one parked (not moving).
+    box = np.zeros((6, 6, 6))
+    box[:, -1, 0] = 20.0
+    box[1, -1, 2] = np.pi / 2
+    box[2, -1, 1] = 3.5
+    box[3, -1, 1], box[3, -1, 2] = 1.0, np.deg2rad(15.0)
+    box[5, -1, 0] = 0.0
+    present = np.ones((6, 6), bool)
+    present[4, -1] = False
+    moving = np.array([1, 1, 1, 1, 1, 0], bool)
+    names = [MANEUVERS[k] for k in maneuvers(box, present, moving)]
+    assert names == ["straight", "turn", "lane change", "straight"]
+    # Headings wrap: -170° to 170° is a 20° change, not 340°.
+    box[1, 0, 2], box[1, -1, 2] = np.deg2rad(-170.0), np.deg2rad(170.0)
+    box[1, -1, :2] = 20.0 * np.cos(np.deg2rad(-170.0)), 20.0 * np.sin(np.deg2rad(-170.0))  # along its heading
+    assert MANEUVERS[maneuvers(box, present, moving)[1]] == "straight"
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,11 @@ dataset: the built-in world, nuScenes, a recording driven through the lidar simu
   ego below 3 m/s (queues, stop-and-go, signals);
 - vehicle speeds: each perceived vehicle present at t and t + 0.5 s, from its box displacement;
 - the share of windows at a junction (``at_junction``: lanes of crossing directions within 20 m
-  of the ego at t, `dogm_jax.data.raster.junction_near`).
+  of the ego at t, `dogm_jax.data.raster.junction_near`);
+- how the future branches (`MANEUVERS`): each perceived vehicle moving at t and present at
+  t + 2.5 s (the last target) either turns (its heading changes by more than 20°), changes lane
+  (heading within 20° but displaced more than 1.5 m sideways of its heading at t), or keeps
+  straight; shares of all such vehicles, and of those in windows at a junction.
 """
 
 from __future__ import annotations
@@ -21,6 +25,9 @@ import dataclasses
 import numpy as np
 
 SLOW_EGO_MPS = 3.0
+MANEUVERS = ("straight", "turn", "lane change")
+TURN_RAD = np.deg2rad(20.0)
+LANE_CHANGE_M = 1.5
 TRAFFIC_FIELDS = ("vehicle_id", "vehicle_box", "vehicle_present", "vehicle_perceived", "vehicle_dynamic", "ego_box", "at_junction")
 
 
@@ -34,10 +41,13 @@ class TrafficStats:
     ego_speed_mps: np.ndarray  # (S,)
     at_junction: np.ndarray  # (S,) bool
     vehicle_speed_mps: np.ndarray  # (V,) perceived vehicles present at t and t + step
+    maneuver: np.ndarray  # (M,) index into MANEUVERS of each perceived vehicle moving at t, present at the horizon
+    maneuver_at_junction: np.ndarray  # (M,) bool: its window is at a junction
 
     def summary(self) -> dict[str, float]:
         """The figures of the report: shares, means and percentiles."""
         pct = lambda x, q: float(np.percentile(x, q)) if len(x) else float("nan")
+        share = lambda flags: float(np.mean(flags)) if len(flags) else float("nan")
         return {
             "windows": int(len(self.perceived)),
             "moving_share": float(self.moving.sum() / max(self.perceived.sum(), 1)),
@@ -49,11 +59,29 @@ class TrafficStats:
             "vehicle_speed_p10": pct(self.vehicle_speed_mps, 10), "vehicle_speed_p50": pct(self.vehicle_speed_mps, 50),
             "vehicle_speed_p90": pct(self.vehicle_speed_mps, 90),
             "junction_share": float(np.mean(self.at_junction)) if len(self.perceived) else float("nan"),
+            "maneuvers": int(len(self.maneuver)), "maneuvers_at_junction": int(self.maneuver_at_junction.sum()),
+            **{f"{name.replace(' ', '_')}_share": share(self.maneuver == k) for k, name in enumerate(MANEUVERS)},
+            **{f"{name.replace(' ', '_')}_share_at_junction": share(self.maneuver[self.maneuver_at_junction] == k)
+               for k, name in enumerate(MANEUVERS)},
         }
 
 
+def maneuvers(box, present, moving) -> np.ndarray:
+    """`MANEUVERS` indices of the vehicles moving at t and present at the last target time.
+
+    box: ``(V, n, 6)`` (cx, cy, yaw, ...) per target time; present ``(V, n)`` bool; moving ``(V,)`` bool.
+    """
+    kept = moving & present[:, 0] & present[:, -1]
+    start, end = box[kept, 0], box[kept, -1]
+    turn = np.abs(np.angle(np.exp(1j * (end[:, 2] - start[:, 2])))) > TURN_RAD
+    offset = end[:, :2] - start[:, :2]
+    sideways = np.abs(-np.sin(start[:, 2]) * offset[:, 0] + np.cos(start[:, 2]) * offset[:, 1])
+    return np.where(turn, 1, np.where(sideways > LANE_CHANGE_M, 2, 0)).astype(np.int64)
+
+
 def window_traffic(raw: dict, step_s: float) -> tuple[dict, np.ndarray]:
-    """The figures of one stored sequence (`TRAFFIC_FIELDS`) and its vehicles' speeds ``(V,)``.
+    """The figures of one stored sequence (`TRAFFIC_FIELDS`) and its vehicles' speeds ``(V,)``
+    (``figures["maneuver"]``: `maneuvers` of its vehicles).
 
     step_s: time between the stored target frames (``target_step_frames`` x the frame interval).
     """
@@ -68,7 +96,8 @@ def window_traffic(raw: dict, step_s: float) -> tuple[dict, np.ndarray]:
     both = perceived & present[:, 0] & present[:, 1]
     speeds = np.linalg.norm(box[both, 1, :2] - box[both, 0, :2], axis=-1) / step_s
     figures = {"perceived": int(perceived.sum()), "moving": int(moving.sum()), "moving_area_m2": area,
-               "ego_speed_mps": ego_speed, "at_junction": bool(np.asarray(raw["at_junction"]).reshape(-1)[0])}
+               "ego_speed_mps": ego_speed, "at_junction": bool(np.asarray(raw["at_junction"]).reshape(-1)[0]),
+               "maneuver": maneuvers(box, present, moving)}
     return figures, speeds
 
 
@@ -80,9 +109,12 @@ def traffic_statistics(dataset, step_s: float) -> TrafficStats:
         rows.append(figures)
         speeds.append(vehicle_speeds)
     column = lambda name, dtype: np.array([r[name] for r in rows], dtype)
+    junction = column("at_junction", bool)
+    maneuver = [r["maneuver"] for r in rows]
     return TrafficStats(column("perceived", np.int64), column("moving", np.int64), column("moving_area_m2", np.float64),
-                        column("ego_speed_mps", np.float64), column("at_junction", bool),
-                        np.concatenate(speeds) if speeds else np.zeros(0))
+                        column("ego_speed_mps", np.float64), junction, np.concatenate(speeds) if speeds else np.zeros(0),
+                        np.concatenate(maneuver) if rows else np.zeros(0, np.int64),
+                        np.repeat(junction, [len(m) for m in maneuver]) if rows else np.zeros(0, bool))
 
 
 def dataset_step_s(dataset) -> float:
@@ -101,7 +133,12 @@ def markdown_table(summaries: dict[str, dict[str, float]]) -> str:
             ("windows with the ego < 3 m/s", "ego_slow_share", "{:.2f}"),
             ("ego speed p10 / p50 / p90 (m/s)", ("ego_speed_p10", "ego_speed_p50", "ego_speed_p90"), "{:.1f}"),
             ("vehicle speed p10 / p50 / p90 (m/s)", ("vehicle_speed_p10", "vehicle_speed_p50", "vehicle_speed_p90"), "{:.1f}"),
-            ("windows at a junction", "junction_share", "{:.2f}")]
+            ("windows at a junction", "junction_share", "{:.2f}"),
+            ("moving vehicles followed to the horizon (at a junction)", ("maneuvers", "maneuvers_at_junction"), "{:.0f}"),
+            ("moving vehicles over 2.5 s: straight / turn / lane change", ("straight_share", "turn_share", "lane_change_share"),
+             "{:.2f}"),
+            ("... of those at a junction", ("straight_share_at_junction", "turn_share_at_junction",
+                                            "lane_change_share_at_junction"), "{:.2f}")]
     names = list(summaries)
     lines = ["| figure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for label, key, fmt in rows:
