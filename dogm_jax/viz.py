@@ -177,7 +177,9 @@ def save_forecast_figure(path, grid: GridSpec, sample: dict, mean_probabilities,
 
     Input DOGM frames at t-0.9 s and t (cells the semantic channel labels as vehicle outlined in
     yellow), the ground truth at 0.0 ... 2.5 s colour-coded by time over the map, the mean
-    forecast and each sampled future (cells with ``p >= threshold``) in the same code.
+    forecast and each sampled future (cells with ``p >= threshold``) in the same code, and with
+    two samples or more their spread: the per-cell standard deviation across the samples (the
+    largest over the future steps; 0.5 is the most two-valued probabilities can disagree).
 
     Args:
       sample: a decoded sequence (`dogm_jax.data.loader.decode`) with ``x``, ``map``, ``y``.
@@ -191,6 +193,10 @@ def save_forecast_figure(path, grid: GridSpec, sample: dict, mean_probabilities,
               (time_coded_image(squeeze(mean_probabilities) >= threshold, map_image), "forecast (mean)", None)]
     panels += [(time_coded_image(squeeze(p) >= threshold, map_image), f"sampled future {k + 1}", None)
                for k, p in enumerate(sampled_probabilities)]
+    if len(sampled_probabilities) > 1:  # where the samples disagree: their std per cell, the largest over time
+        spread = np.std(np.stack([squeeze(p) for p in sampled_probabilities]), axis=0).max(axis=0)
+        panels.append((plt.get_cmap("magma")(np.clip(spread / 0.5, 0, 1))[..., :3],
+                       f"spread of {len(sampled_probabilities)} samples (std, 0-0.5)", None))
     fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels), 3.9))
     for ax, (image, label, labels) in zip(np.atleast_1d(axes), panels):
         ax.imshow(image, extent=extent, interpolation="nearest")

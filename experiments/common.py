@@ -224,11 +224,15 @@ def report_split(setup: Setup) -> SequenceDataset:
     return SequenceDataset(setup.base.dataset_dir, "test" if "test" in manifest["splits"] else "val")
 
 
+FREE_BITS = 0.25  # nats per latent dimension of the ``ours_all_free_bits`` variant
+
+
 def variant(setup: Setup, name: str) -> ExperimentConfig:
     """The named model variant of the config's experiment.
 
     - ``ours_all`` / ``ours_detector_all``: the forecaster trained on all annotated vehicles with
-      annotation / simulated-detector semantics (Table I);
+      annotation / simulated-detector semantics (Table I); ``ours_all_free_bits``: ``ours_all``
+      with ``FREE_BITS`` nats of KL free bits per latent dimension (`experiments.futures`);
     - ``ours``, ``dogm``, ``dogm_map``, ``dogm_semantics``: the ablation (Table II), trained on
       perceived vehicles; ``ours`` is DOGM + map + semantics;
     - ``predrnn`` / ``taa_convlstm`` / ``lmc_memory``: the OGM baselines (trained on the filter's
@@ -238,6 +242,7 @@ def variant(setup: Setup, name: str) -> ExperimentConfig:
     with_train = lambda **changes: dataclasses.replace(base.train, **changes)
     forecaster = {
         "ours_all": (dict(), dict(target="all")),
+        "ours_all_free_bits": (dict(), dict(target="all", kl_free_bits=FREE_BITS)),
         "ours_detector_all": (dict(), dict(target="all", semantic_source="detector")),
         "ours": (dict(), dict()),
         "dogm": (dict(use_map=False, use_semantics=False), dict()),

@@ -46,6 +46,36 @@ def save_retention_curve(path, curves: dict, title: str):
     plt.close(fig)
 
 
+def save_reliability_diagram(path, rows: list[dict], steps, step_labels, title: str):
+    """Reliability diagrams, one panel per future step in ``steps``: each row's (a method's) mean
+    predicted probability against the observed frequency per bin (`experiments.futures`'
+    ``calibration_row``), with the diagonal of a calibrated predictor; the marker area grows
+    with the bin's share of cells."""
+    fig, axes = plt.subplots(1, len(steps), figsize=(5 * len(steps), 4.6), squeeze=False)
+    for ax, step in zip(axes[0], steps):
+        ax.plot([0, 1], [0, 1], color="0.6", linewidth=1, linestyle="--", label="calibrated")
+        for row in rows:
+            predicted = np.asarray(row["reliability_predicted"], np.float64)[step]
+            observed = np.asarray(row["reliability_observed"], np.float64)[step]
+            cells = np.asarray(row["reliability_cells"], np.float64)[step]
+            kept = cells > 0
+            (line,) = ax.plot(predicted[kept], observed[kept], "-", linewidth=1,
+                              label=f"{row['method']} (ECE {row['ece'][step]:.3f})")
+            share = cells[kept] / cells.sum()
+            ax.scatter(predicted[kept], observed[kept], s=12 + 200 * np.sqrt(share), color=line.get_color())
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("predicted probability (bin mean)")
+        ax.set_ylabel("observed frequency")
+        ax.set_title(f"t+{step_labels[step]}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def save_training_figure(workdir) -> pathlib.Path:
     """``training_curves.png``: training loss per log step and validation loss per epoch (left);
     validation IoU@0.5, PR-AUC and soft-IoU (means over the future steps) per epoch (right)."""

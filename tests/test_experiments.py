@@ -13,7 +13,7 @@ from test_train import TINY_MODEL
 from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.errors import ConfigError
 from dogm_jax.models.ogm import OGMConfig
-from experiments import ablation, common, compare_ogm, demo, figures, postprocess_figure, study
+from experiments import ablation, common, compare_ogm, demo, figures, futures, postprocess_figure, study
 
 
 @pytest.fixture
@@ -94,6 +94,18 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     with pytest.raises(ConfigError, match="not a test sequence"):
         figures.run(seed0, [5], log=log.append)
     assert not any("training " in line for line in log)
+
+    diversity, calibration, headlines = futures.run(seed0, num_samples=3, log=log.append)
+    assert not any("training " in line for line in log)
+    assert "best of 3 IoU@0.5" in diversity and "(1 sequences)" in diversity and "PredRNN v2" in calibration
+    saved_rows = json.loads((seed0.out / "futures" / "calibration.json").read_text())
+    assert [r["method"] for r in saved_rows] == ["Ours (the paper's loss), mean forecast",
+                                                  "Ours (the paper's loss), average of 3 samples",
+                                                  *[compare_ogm.LABELS[m] for m in futures.BASELINES]]
+    assert all(0.0 <= e <= 1.0 for r in saved_rows for e in r["ece"])
+    assert (seed0.out / "futures" / "reliability.png").stat().st_size > 10_000
+    assert 0.0 <= headlines["ours_all"]["best_iou_2.5s"] <= 1.0
+    assert "± " in futures.seeds_markdown({0: headlines, 1: headlines}, 3, "t")
 
     fig5 = postprocess_figure.run(seed0, "predrnn", step=2, log=log.append)
     assert fig5.stat().st_size > 10_000 and not any("training " in line for line in log)

@@ -1,0 +1,263 @@
+"""Probabilistic futures: are K sampled futures different, does one of them match what happened,
+and are the predicted probabilities calibrated? (`dogm_jax.eval.samples`)
+
+    python -m experiments.futures --config experiments/configs/quick.py [--samples 10] [--train-steps 240]
+
+Uses the forecaster trained on all annotated vehicles (``ours_all``, shared with
+`experiments.demo` / `compare_ogm`: run after the demo, nothing is trained again; ``--variants
+ours_all ours_all_free_bits`` adds the variant trained with KL free bits, the fix compared for
+posterior collapse) and the baselines of ``--baselines`` (default: persistence, the filter's
+forward prediction, PredRNN v2), on the split the tables report on (test where the dataset has
+one; checkpoints are selected on val). Writes into ``<out>/futures/``:
+
+- ``diversity.md`` / ``.json``: per future step, the mean forecast's soft-IoU and IoU@0.5 beside
+  the best of K samples', the samples' mean pairwise 1 - IoU, their generalised energy distance
+  to the truth and their spread, for all sequences and split by whether the ego is at a junction
+  (``at_junction``: lanes of crossing directions within 20 m), where the future branches;
+- ``calibration.md`` / ``.json``: expected calibration error per step of every method (the
+  forecaster's mean forecast and the average of its K samples, the baselines after the paper's
+  post-processing), over all cells and over the cells predicted at p >= 0.1;
+- ``reliability.png``: the reliability diagrams at t+0.5 s and t+2.5 s.
+
+With ``--seeds 0 1 2`` it does so for the models of each seed (``<out>/seed-<s>/``, where
+`experiments.study` trains) and writes ``<out>/futures.md``: each variant's headline numbers
+(`headline`) as mean ± std over the seeds.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+
+from dogm_jax.errors import ConfigError
+from dogm_jax.eval import metrics, samples
+from dogm_jax.train.predict import sampled_predictor, trained_predictor
+from experiments import common, compare_ogm, plots
+
+BASELINES = ("persistence", "filter_forecast", "predrnn")
+STEPS = ("0.5 s", "1.0 s", "1.5 s", "2.0 s", "2.5 s")
+
+
+def forecaster_scores(setup: common.Setup, variant: str, split, num_samples: int, seed: int, log=print) -> dict:
+    """A forecaster variant's per-sequence counts and sample-set scores, and the calibration counts
+    of its mean forecast and of the average of its samples, over ``split``."""
+    trained = common.train_or_restore(setup, variant, log)
+    grid = split.network_grid
+    mean_predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, grid)
+    sample_predict = sampled_predictor(trained.config.model, trained.graphdef, trained.state, grid, num_samples, seed)
+    num_steps = len(STEPS)
+    mean_counts, scores, junction = [], [], []
+    calibration = {"mean": samples.empty_calibration(num_steps), "sample_average": samples.empty_calibration(num_steps)}
+    progress = common.ProgressBar(f"sample {num_samples} futures")
+    done = 0
+    for batch in split.batches(setup.base.train.batch_size, shuffle=False, drop_remainder=False,
+                               semantic_source=trained.config.train.semantic_source, target="all"):
+        truth = batch["y"][:, 1:]
+        mean = mean_predict(batch)["vehicles"]
+        sampled = sample_predict(batch)["samples"]
+        mean_counts.append(jax.device_get(metrics.sample_counts(mean, truth)))
+        scores.append(jax.device_get(samples.sample_set_scores(sampled, truth)))
+        junction.append(np.asarray(batch["at_junction"]).reshape(-1) > 0)
+        calibration["mean"] = samples.update_calibration(calibration["mean"], mean, truth)
+        calibration["sample_average"] = samples.update_calibration(calibration["sample_average"], sampled.mean(0), truth)
+        done += len(batch["index"])
+        progress(done, len(split))
+    stack = lambda parts: jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
+    return {"trained": trained, "mean_counts": stack(mean_counts), "scores": stack(scores),
+            "at_junction": np.concatenate(junction), "calibration": calibration}
+
+
+def baseline_calibration(setup: common.Setup, method: str, split, log=print) -> samples.CalibrationCounts:
+    """The calibration counts of a baseline (`compare_ogm.METHODS`) over ``split``."""
+    predict, _, semantic_source, _ = compare_ogm.method_predictor(setup, method, split, log)
+    counts = samples.empty_calibration(len(STEPS))
+    progress = common.ProgressBar(f"calibration {method}")
+    done = 0
+    for batch in split.batches(setup.base.train.batch_size, shuffle=False, drop_remainder=False,
+                               semantic_source=semantic_source, target="all"):
+        counts = samples.update_calibration(counts, predict(batch)["vehicles"], batch["y"][:, 1:])
+        done += len(batch["index"])
+        progress(done, len(split))
+    return counts
+
+
+def diversity_rows(result: dict) -> list[dict]:
+    """One row per sequence group (all, at a junction, elsewhere): the mean forecast's pooled
+    scores beside `samples.summarize_samples`."""
+    junction = result["at_junction"]
+    rows = []
+    for group, where in (("all", np.ones_like(junction)), ("at a junction", junction), ("elsewhere", ~junction)):
+        summary = samples.summarize_samples(result["scores"], where)
+        if summary["sequences"]:
+            pooled = type(result["mean_counts"])(*(np.asarray(leaf)[where].sum(0) for leaf in result["mean_counts"]))
+            summary.update(mean_soft_iou=[float(v) for v in metrics.soft_iou(pooled)],
+                           mean_iou=[float(v) for v in metrics.iou_at(pooled, 0.5)])
+        rows.append({"group": group, **summary})
+    return rows
+
+
+def calibration_row(label: str, counts: samples.CalibrationCounts) -> dict:
+    predicted, observed, cells = samples.reliability(counts)
+    return {"method": label, "ece": samples.expected_calibration_error(counts).tolist(),
+            "ece_from_0.1": samples.expected_calibration_error(counts, min_probability=0.1).tolist(),
+            "reliability_predicted": predicted.tolist(), "reliability_observed": observed.tolist(),
+            "reliability_cells": cells.tolist()}
+
+
+def _cells(values, fmt=".3f") -> str:
+    return " | ".join("n/a" if v != v else format(v, fmt) for v in values)
+
+
+def diversity_markdown(rows: list[dict], num_samples: int, title: str) -> str:
+    header = "| quantity | " + " | ".join(STEPS) + " |\n|---|" + "---:|" * len(STEPS)
+    quantities = [("mean_soft_iou", "mean forecast soft-IoU"), ("best_soft_iou", f"best of {num_samples} soft-IoU"),
+                  ("mean_iou", "mean forecast IoU@0.5"), ("best_iou", f"best of {num_samples} IoU@0.5"),
+                  ("diversity", "diversity (pairwise 1 - IoU)"), ("energy_distance", "energy distance (1 - IoU)"),
+                  ("spread", "spread (std, whole grid)"), ("local_spread", "spread (std, cells with p > 0.1)")]
+    lines = [f"### {title}", ""]
+    for row in rows:
+        lines += [f"**{row['group']}** ({row['sequences']} sequences)", ""]
+        if not row["sequences"]:
+            lines += ["(none)", ""]
+            continue
+        lines += [header, *[f"| {label} | {_cells(row[key], '.4f' if 'spread' in key else '.3f')} |"
+                            for key, label in quantities], ""]
+        gain = (row["best_iou"][-1] - row["mean_iou"][-1]) / max(row["mean_iou"][-1], 1e-12)
+        lines += [f"Best of {num_samples} IoU@0.5 at 2.5 s against the mean forecast's: {100 * gain:+.1f} %.", ""]
+    by_group = {row["group"]: row for row in rows}
+    if by_group["at a junction"]["sequences"] and by_group["elsewhere"]["sequences"]:
+        ratio = by_group["at a junction"]["diversity"][-1] / max(by_group["elsewhere"]["diversity"][-1], 1e-12)
+        lines += [f"Diversity at 2.5 s at a junction / elsewhere: {ratio:.2f}.", ""]
+    return "\n".join(lines)
+
+
+def calibration_markdown(rows: list[dict], title: str) -> str:
+    header = "| method | " + " | ".join(STEPS) + " |\n|---|" + "---:|" * len(STEPS)
+    lines = [f"### {title}", "", "Expected calibration error, all cells (10 bins):", "", header,
+             *[f"| {row['method']} | {_cells(row['ece'])} |" for row in rows], "",
+             "Expected calibration error of the cells predicted at p >= 0.1:", "", header,
+             *[f"| {row['method']} | {_cells(row['ece_from_0.1'])} |" for row in rows], ""]
+    return "\n".join(lines)
+
+
+VARIANTS = ("ours_all", "ours_all_free_bits")
+VARIANT_LABELS = {"ours_all": "Ours (the paper's loss)", "ours_all_free_bits": f"Ours, KL free bits {common.FREE_BITS}"}
+
+
+def headline(rows: list[dict], calibration: list[dict]) -> dict:
+    """The numbers the goals are about, for one variant and seed: at 2.5 s the best-of-K IoU gain
+    over the mean forecast (%), the diversity at a junction over elsewhere, and the largest ECE
+    over the steps (mean forecast and sample average; all cells and from p >= 0.1)."""
+    by_group = {row["group"]: row for row in rows}
+    every = by_group["all"]
+    junction, elsewhere = by_group["at a junction"], by_group["elsewhere"]
+    ratio = (junction["diversity"][-1] / elsewhere["diversity"][-1]
+             if junction["sequences"] and elsewhere["sequences"] and elsewhere["diversity"][-1] > 0 else float("nan"))
+    mean, average = calibration
+    return {"mean_iou_2.5s": every["mean_iou"][-1], "best_iou_2.5s": every["best_iou"][-1],
+            "best_gain_percent": 100 * (every["best_iou"][-1] - every["mean_iou"][-1]) / max(every["mean_iou"][-1], 1e-12),
+            "mean_soft_iou": float(np.mean(every["mean_soft_iou"])), "diversity_2.5s": every["diversity"][-1],
+            "energy_distance_2.5s": every["energy_distance"][-1], "junction_diversity_ratio": ratio,
+            "max_ece_mean": float(np.nanmax(mean["ece"])), "max_ece_from_0.1_mean": float(np.nanmax(mean["ece_from_0.1"])),
+            "max_ece_samples": float(np.nanmax(average["ece"])),
+            "max_ece_from_0.1_samples": float(np.nanmax(average["ece_from_0.1"]))}
+
+
+def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variants=("ours_all",), seed: int = 0,
+        log=print) -> tuple[str, str, dict]:
+    """The diversity and calibration tables (markdown) of the forecaster ``variants`` and of
+    ``baselines``, and each variant's `headline`."""
+    common.ensure_dataset(setup, log)
+    split = common.report_split(setup)
+    where = f"{setup.name} config, {len(split)} {split.split} sequences"
+    diversity_md, calibration, rows_of, headlines = [], [], {}, {}
+    for variant in variants:
+        result = forecaster_scores(setup, variant, split, num_samples, seed, log)
+        label = VARIANT_LABELS.get(variant, variant)
+        rows_of[variant] = diversity_rows(result)
+        diversity_md.append(diversity_markdown(rows_of[variant], num_samples,
+                                               f"Sampled futures: {label} ({where}, model {result['trained'].checkpoint})"))
+        mine = [calibration_row(f"{label}, mean forecast", result["calibration"]["mean"]),
+                calibration_row(f"{label}, average of {num_samples} samples", result["calibration"]["sample_average"])]
+        headlines[variant] = headline(rows_of[variant], mine)
+        calibration += mine
+    calibration += [calibration_row(compare_ogm.LABELS[m], baseline_calibration(setup, m, split, log)) for m in baselines]
+    diversity_md = "\n".join(diversity_md)
+    calibration_md = calibration_markdown(calibration, f"Calibration ({where})")
+    out = setup.out / "futures"
+    if common.is_primary():
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "diversity.md").write_text(diversity_md)
+        (out / "diversity.json").write_text(json.dumps({"rows": rows_of, "headlines": headlines}, indent=1))
+        (out / "calibration.md").write_text(calibration_md)
+        (out / "calibration.json").write_text(json.dumps(calibration, indent=1))
+        plots.save_reliability_diagram(out / "reliability.png", calibration, steps=(0, len(STEPS) - 1),
+                                       step_labels=STEPS, title=f"Reliability ({setup.name} config, {split.split})")
+    return diversity_md, calibration_md, headlines
+
+
+HEADLINE_COLUMNS = [("mean_soft_iou", "mean forecast soft-IoU", ".3f"), ("mean_iou_2.5s", "mean IoU@0.5 @2.5 s", ".3f"),
+                    ("best_iou_2.5s", "best-of-K IoU@0.5 @2.5 s", ".3f"), ("best_gain_percent", "gain %", ".1f"),
+                    ("diversity_2.5s", "diversity @2.5 s", ".3f"), ("energy_distance_2.5s", "energy distance @2.5 s", ".3f"),
+                    ("junction_diversity_ratio", "diversity junction / elsewhere", ".2f"),
+                    ("max_ece_mean", "max ECE (mean)", ".4f"), ("max_ece_from_0.1_mean", "max ECE p>=0.1 (mean)", ".3f"),
+                    ("max_ece_samples", "max ECE (samples)", ".4f"),
+                    ("max_ece_from_0.1_samples", "max ECE p>=0.1 (samples)", ".3f")]
+
+
+def seeds_markdown(per_seed: dict[int, dict], num_samples: int, title: str) -> str:
+    """Each variant's `headline` numbers: mean ± std over the seeds (NaN seeds left out)."""
+    seeds = sorted(per_seed)
+    variants = list(per_seed[seeds[0]])
+    header = "| variant | " + " | ".join(h for _, h, _ in HEADLINE_COLUMNS) + " |"
+    lines = [f"### {title}", "", f"K = {num_samples} samples; mean ± std over seeds {', '.join(map(str, seeds))}.", "",
+             header, "|---|" + "---:|" * len(HEADLINE_COLUMNS)]
+    for variant in variants:
+        cells = []
+        for key, _, fmt in HEADLINE_COLUMNS:
+            values = np.asarray([per_seed[s][variant][key] for s in seeds], np.float64)
+            values = values[np.isfinite(values)]
+            cells.append(f"{format(values.mean(), fmt)} ± {format(values.std(), fmt)}" if len(values) else "n/a")
+        lines.append(f"| {VARIANT_LABELS.get(variant, variant)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    parser = common.experiment_parser("experiments.futures", __doc__)
+    parser.add_argument("--samples", type=int, default=10, help="sampled futures per sequence (K)")
+    parser.add_argument("--variants", nargs="+", default=["ours_all"], choices=VARIANTS)
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="training seeds: the models of <out>/seed-<s>/ (the study's); default: <out>'s own (the demo's)")
+    parser.add_argument("--baselines", nargs="*", default=list(BASELINES), choices=[m for m in compare_ogm.METHODS
+                                                                                  if not m.startswith("ours")])
+    args = parser.parse_args(argv)
+    if args.samples < 1:
+        raise ConfigError(f"--samples must be >= 1, got {args.samples}")
+    if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
+        raise ConfigError(f"--seeds must be distinct, got {args.seeds}")
+    setup = common.setup_from_args(args)
+    common.ensure_dataset(setup, workers=common.default_workers())
+    if args.seeds is None:
+        diversity_md, calibration_md, _ = run(setup, args.samples, args.baselines, args.variants)
+        print(diversity_md)
+        print(calibration_md)
+        print(f"tables and the reliability diagram in {setup.out / 'futures'}")
+        return
+    per_seed = {}
+    for seed in args.seeds:
+        _, _, per_seed[seed] = run(common.seeded(setup, seed), args.samples, args.baselines, args.variants)
+    markdown = seeds_markdown(per_seed, args.samples, f"Sampled futures and calibration over seeds ({setup.name} config)")
+    if common.is_primary():
+        (setup.out / "futures.md").write_text(markdown)
+    print(markdown)
+    print(f"per seed: {setup.out}/seed-<s>/futures/; over seeds: {setup.out / 'futures.md'}")
+
+
+def cli():
+    common.run_cli(main)
+
+
+if __name__ == "__main__":
+    cli()
