@@ -15,8 +15,9 @@ one; checkpoints are selected on val). Writes into ``<out>/futures/``:
   to the truth and their spread, for all sequences and split by whether the ego is at a junction
   (``at_junction``: lanes of crossing directions within 20 m), where the future branches;
 - ``calibration.md`` / ``.json``: expected calibration error per step of every method (the
-  forecaster's mean forecast and the average of its K samples, the baselines after the paper's
-  post-processing), over all cells and over the cells predicted at p >= 0.1;
+  forecaster's mean forecast and the average of its K samples, each as trained and with the
+  BCE's positive weight undone, `dogm_jax.models.losses.unweight_probability`; the baselines
+  after the paper's post-processing), over all cells and over the cells predicted at p >= 0.1;
 - ``reliability.png``: the reliability diagrams at t+0.5 s and t+2.5 s.
 
 With ``--seeds 0 1 2`` it does so for the models of each seed (``<out>/seed-<s>/``, where
@@ -33,10 +34,16 @@ import numpy as np
 
 from dogm_jax.errors import ConfigError
 from dogm_jax.eval import metrics, samples
+from dogm_jax.models.losses import unweight_probability
 from dogm_jax.train.predict import sampled_predictor, trained_predictor
 from experiments import common, compare_ogm, plots
 
 BASELINES = ("persistence", "filter_forecast", "predrnn")
+# The forecaster's probabilities whose calibration is measured: the mean forecast and the average
+# of the samples, as trained and with the BCE's positive weight undone (`unweight_probability`).
+CALIBRATED = {"mean": "mean forecast", "sample_average": "average of {k} samples",
+              "mean_unweighted": "mean forecast, positive weight undone",
+              "sample_average_unweighted": "average of {k} samples, positive weight undone"}
 STEPS = ("0.5 s", "1.0 s", "1.5 s", "2.0 s", "2.5 s")
 
 
@@ -48,8 +55,9 @@ def forecaster_scores(setup: common.Setup, variant: str, split, num_samples: int
     mean_predict = trained_predictor(trained.config.model, trained.graphdef, trained.state, grid)
     sample_predict = sampled_predictor(trained.config.model, trained.graphdef, trained.state, grid, num_samples, seed)
     num_steps = len(STEPS)
-    mean_counts, scores, junction = [], [], []
-    calibration = {"mean": samples.empty_calibration(num_steps), "sample_average": samples.empty_calibration(num_steps)}
+    mean_counts, unweighted_counts, scores, junction = [], [], [], []
+    calibration = {kind: samples.empty_calibration(num_steps) for kind in CALIBRATED}
+    pos_weight = trained.config.train.pos_weight
     progress = common.ProgressBar(f"sample {num_samples} futures")
     done = 0
     for batch in split.batches(setup.base.train.batch_size, shuffle=False, drop_remainder=False,
@@ -57,15 +65,21 @@ def forecaster_scores(setup: common.Setup, variant: str, split, num_samples: int
         truth = batch["y"][:, 1:]
         mean = mean_predict(batch)["vehicles"]
         sampled = sample_predict(batch)["samples"]
+        unweighted = unweight_probability(mean, pos_weight)
         mean_counts.append(jax.device_get(metrics.sample_counts(mean, truth)))
+        unweighted_counts.append(jax.device_get(metrics.sample_counts(unweighted, truth)))
         scores.append(jax.device_get(samples.sample_set_scores(sampled, truth)))
         junction.append(np.asarray(batch["at_junction"]).reshape(-1) > 0)
         calibration["mean"] = samples.update_calibration(calibration["mean"], mean, truth)
         calibration["sample_average"] = samples.update_calibration(calibration["sample_average"], sampled.mean(0), truth)
+        calibration["mean_unweighted"] = samples.update_calibration(calibration["mean_unweighted"], unweighted, truth)
+        calibration["sample_average_unweighted"] = samples.update_calibration(
+            calibration["sample_average_unweighted"], unweight_probability(sampled, pos_weight).mean(0), truth)
         done += len(batch["index"])
         progress(done, len(split))
     stack = lambda parts: jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
-    return {"trained": trained, "mean_counts": stack(mean_counts), "scores": stack(scores),
+    return {"trained": trained, "mean_counts": stack(mean_counts), "unweighted_counts": stack(unweighted_counts),
+            "scores": stack(scores),
             "at_junction": np.concatenate(junction), "calibration": calibration}
 
 
@@ -92,8 +106,10 @@ def diversity_rows(result: dict) -> list[dict]:
         summary = samples.summarize_samples(result["scores"], where)
         if summary["sequences"]:
             pooled = type(result["mean_counts"])(*(np.asarray(leaf)[where].sum(0) for leaf in result["mean_counts"]))
+            unweighted = type(pooled)(*(np.asarray(leaf)[where].sum(0) for leaf in result["unweighted_counts"]))
             summary.update(mean_soft_iou=[float(v) for v in metrics.soft_iou(pooled)],
-                           mean_iou=[float(v) for v in metrics.iou_at(pooled, 0.5)])
+                           mean_iou=[float(v) for v in metrics.iou_at(pooled, 0.5)],
+                           unweighted_soft_iou=float(np.mean(metrics.soft_iou(unweighted))))
         rows.append({"group": group, **summary})
     return rows
 
@@ -155,14 +171,17 @@ def headline(rows: list[dict], calibration: list[dict]) -> dict:
     junction, elsewhere = by_group["at a junction"], by_group["elsewhere"]
     ratio = (junction["diversity"][-1] / elsewhere["diversity"][-1]
              if junction["sequences"] and elsewhere["sequences"] and elsewhere["diversity"][-1] > 0 else float("nan"))
-    mean, average = calibration
+    mean, average, mean_unweighted, _ = calibration
     return {"mean_iou_2.5s": every["mean_iou"][-1], "best_iou_2.5s": every["best_iou"][-1],
             "best_gain_percent": 100 * (every["best_iou"][-1] - every["mean_iou"][-1]) / max(every["mean_iou"][-1], 1e-12),
             "mean_soft_iou": float(np.mean(every["mean_soft_iou"])), "diversity_2.5s": every["diversity"][-1],
             "energy_distance_2.5s": every["energy_distance"][-1], "junction_diversity_ratio": ratio,
             "max_ece_mean": float(np.nanmax(mean["ece"])), "max_ece_from_0.1_mean": float(np.nanmax(mean["ece_from_0.1"])),
             "max_ece_samples": float(np.nanmax(average["ece"])),
-            "max_ece_from_0.1_samples": float(np.nanmax(average["ece_from_0.1"]))}
+            "max_ece_from_0.1_samples": float(np.nanmax(average["ece_from_0.1"])),
+            "unweighted_soft_iou": every["unweighted_soft_iou"],
+            "max_ece_unweighted": float(np.nanmax(mean_unweighted["ece"])),
+            "max_ece_from_0.1_unweighted": float(np.nanmax(mean_unweighted["ece_from_0.1"]))}
 
 
 def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variants=("ours_all",), seed: int = 0,
@@ -179,8 +198,8 @@ def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variant
         rows_of[variant] = diversity_rows(result)
         diversity_md.append(diversity_markdown(rows_of[variant], num_samples,
                                                f"Sampled futures: {label} ({where}, model {result['trained'].checkpoint})"))
-        mine = [calibration_row(f"{label}, mean forecast", result["calibration"]["mean"]),
-                calibration_row(f"{label}, average of {num_samples} samples", result["calibration"]["sample_average"])]
+        mine = [calibration_row(f"{label}, {name.format(k=num_samples)}", result["calibration"][kind])
+                for kind, name in CALIBRATED.items()]
         headlines[variant] = headline(rows_of[variant], mine)
         calibration += mine
     calibration += [calibration_row(compare_ogm.LABELS[m], baseline_calibration(setup, m, split, log)) for m in baselines]
@@ -204,7 +223,10 @@ HEADLINE_COLUMNS = [("mean_soft_iou", "mean forecast soft-IoU", ".3f"), ("mean_i
                     ("junction_diversity_ratio", "diversity junction / elsewhere", ".2f"),
                     ("max_ece_mean", "max ECE (mean)", ".4f"), ("max_ece_from_0.1_mean", "max ECE p>=0.1 (mean)", ".3f"),
                     ("max_ece_samples", "max ECE (samples)", ".4f"),
-                    ("max_ece_from_0.1_samples", "max ECE p>=0.1 (samples)", ".3f")]
+                    ("max_ece_from_0.1_samples", "max ECE p>=0.1 (samples)", ".3f"),
+                    ("unweighted_soft_iou", "soft-IoU, weight undone", ".3f"),
+                    ("max_ece_unweighted", "max ECE, weight undone", ".4f"),
+                    ("max_ece_from_0.1_unweighted", "max ECE p>=0.1, weight undone", ".3f")]
 
 
 def seeds_markdown(per_seed: dict[int, dict], num_samples: int, title: str) -> str:

@@ -99,9 +99,8 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     assert not any("training " in line for line in log)
     assert "best of 3 IoU@0.5" in diversity and "(1 sequences)" in diversity and "PredRNN v2" in calibration
     saved_rows = json.loads((seed0.out / "futures" / "calibration.json").read_text())
-    assert [r["method"] for r in saved_rows] == ["Ours (the paper's loss), mean forecast",
-                                                  "Ours (the paper's loss), average of 3 samples",
-                                                  *[compare_ogm.LABELS[m] for m in futures.BASELINES]]
+    ours = [f"Ours (the paper's loss), {name.format(k=3)}" for name in futures.CALIBRATED.values()]
+    assert [r["method"] for r in saved_rows] == ours + [compare_ogm.LABELS[m] for m in futures.BASELINES]
     assert all(0.0 <= e <= 1.0 for r in saved_rows for e in r["ece"])
     assert (seed0.out / "futures" / "reliability.png").stat().st_size > 10_000
     assert 0.0 <= headlines["ours_all"]["best_iou_2.5s"] <= 1.0

@@ -97,6 +97,14 @@ def test_loss_matches_a_hand_computation_and_kl_is_non_negative():
         assert float(losses.gaussian_kl(a, b, c, d)) >= 0
     assert float(losses.gaussian_kl(a, b, a, b)) == pytest.approx(0.0, abs=1e-6)
 
+    # The weighted BCE's optimum for a cell occupied with probability p is 5p / (5p + 1 - p);
+    # unweight_probability maps it back to p.
+    p_true = np.linspace(0.0, 1.0, 11)
+    q_opt = np.asarray([min(np.linspace(1e-4, 1 - 1e-4, 20001), key=lambda q: -(5 * p * np.log(q) + (1 - p) * np.log(1 - q)))
+                        for p in p_true[1:-1]])
+    np.testing.assert_allclose(q_opt, 5 * p_true[1:-1] / (5 * p_true[1:-1] + 1 - p_true[1:-1]), atol=1e-4)
+    np.testing.assert_allclose(losses.unweight_probability(q_opt, 5.0), p_true[1:-1], atol=1e-3)
+
     # Free bits: each dimension's KL counts as at least that many nats in the loss; the reported
     # KL stays the plain one, and the gradient of a dimension under the floor is 0.
     per_dim = np.ravel(ls_p - ls_f - 0.5 + (np.exp(2 * ls_f) + (mu_f - mu_p) ** 2) / (2 * np.exp(2 * ls_p)))

@@ -19,6 +19,17 @@ def weighted_bce(logits, targets, pos_weight: float = 5.0):
     return -jnp.mean(pos_weight * targets * jax.nn.log_sigmoid(logits) + (1.0 - targets) * jax.nn.log_sigmoid(-logits))
 
 
+def unweight_probability(probabilities, pos_weight: float):
+    """The probability ``p`` of which a ``pos_weight``-weighted BCE's optimum is ``probabilities``.
+
+    Weighted BCE is minimised at ``q = w p / (w p + 1 - p)`` (positives count ``w`` times), so a
+    model trained with it reports inflated probabilities (w = 5: a cell occupied one time in ten
+    comes out at 0.36). ``p = q / (w - (w - 1) q)`` undoes that, exactly at the optimum and
+    monotonically everywhere (the ranking, hence PR-AUC, is unchanged).
+    """
+    return probabilities / (pos_weight - (pos_weight - 1.0) * probabilities)
+
+
 def gaussian_kl_per_dim(mu_f, log_sigma_f, mu_p, log_sigma_p):
     """``(D,)`` KL(N(mu_f, sigma_f) || N(mu_p, sigma_p)) of each latent dimension of diagonal
     Gaussians ``(B, D)``, averaged over B."""
