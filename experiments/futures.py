@@ -212,7 +212,9 @@ def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variant
         (out / "diversity.json").write_text(json.dumps({"rows": rows_of, "headlines": headlines}, indent=1))
         (out / "calibration.md").write_text(calibration_md)
         (out / "calibration.json").write_text(json.dumps(calibration, indent=1))
-        plots.save_reliability_diagram(out / "reliability.png", calibration, steps=(0, len(STEPS) - 1),
+        # The mean forecasts and the baselines (the samples' averages lie on their mean forecast's curve).
+        drawn = [row for row in calibration if "samples" not in row["method"]]
+        plots.save_reliability_diagram(out / "reliability.png", drawn, steps=(0, len(STEPS) - 1),
                                        step_labels=STEPS, title=f"Reliability ({setup.name} config, {split.split})")
     return diversity_md, calibration_md, headlines
 

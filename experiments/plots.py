@@ -50,28 +50,32 @@ def save_reliability_diagram(path, rows: list[dict], steps, step_labels, title: 
     """Reliability diagrams, one panel per future step in ``steps``: each row's (a method's) mean
     predicted probability against the observed frequency per bin (`experiments.futures`'
     ``calibration_row``), with the diagonal of a calibrated predictor; the marker area grows
-    with the bin's share of cells."""
-    fig, axes = plt.subplots(1, len(steps), figsize=(5 * len(steps), 4.6), squeeze=False)
+    with the bin's share of cells. One legend below, with each method's ECE at those steps."""
+    fig, axes = plt.subplots(1, len(steps), figsize=(5.2 * len(steps), 5.2), squeeze=False)
+    lines = []
     for ax, step in zip(axes[0], steps):
-        ax.plot([0, 1], [0, 1], color="0.6", linewidth=1, linestyle="--", label="calibrated")
-        for row in rows:
+        ax.plot([0, 1], [0, 1], color="0.6", linewidth=1, linestyle="--")
+        for k, row in enumerate(rows):
             predicted = np.asarray(row["reliability_predicted"], np.float64)[step]
             observed = np.asarray(row["reliability_observed"], np.float64)[step]
             cells = np.asarray(row["reliability_cells"], np.float64)[step]
             kept = cells > 0
-            (line,) = ax.plot(predicted[kept], observed[kept], "-", linewidth=1,
-                              label=f"{row['method']} (ECE {row['ece'][step]:.3f})")
-            share = cells[kept] / cells.sum()
-            ax.scatter(predicted[kept], observed[kept], s=12 + 200 * np.sqrt(share), color=line.get_color())
+            color = plt.get_cmap("tab10")(k % 10)
+            (line,) = ax.plot(predicted[kept], observed[kept], "-", linewidth=1.2, color=color)
+            ax.scatter(predicted[kept], observed[kept], s=10 + 200 * np.sqrt(cells[kept] / cells.sum()), color=color)
+            if step == steps[0]:
+                eces = ", ".join(f"t+{step_labels[s]} {row['ece'][s]:.3f}" for s in steps)
+                lines.append((line, f"{row['method']} (ECE {eces})"))
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)
         ax.set_xlabel("predicted probability (bin mean)")
         ax.set_ylabel("observed frequency")
         ax.set_title(f"t+{step_labels[step]}")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+    fig.legend([line for line, _ in lines], [label for _, label in lines], loc="lower center", ncol=2, fontsize=7,
+               frameon=False)
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.04 + 0.035 * ((len(rows) + 1) // 2), 1, 0.96))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
