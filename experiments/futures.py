@@ -36,7 +36,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.eval import metrics, samples
 from dogm_jax.models.losses import unweight_probability
 from dogm_jax.train.predict import sampled_predictor, trained_predictor
-from experiments import common, compare_ogm, plots
+from experiments import common, compare_ogm, plots, study
 
 BASELINES = ("persistence", "filter_forecast", "predrnn")
 # The forecaster's probabilities whose calibration is measured: the mean forecast and the average
@@ -70,11 +70,9 @@ def forecaster_scores(setup: common.Setup, variant: str, split, num_samples: int
         unweighted_counts.append(jax.device_get(metrics.sample_counts(unweighted, truth)))
         scores.append(jax.device_get(samples.sample_set_scores(sampled, truth)))
         junction.append(np.asarray(batch["at_junction"]).reshape(-1) > 0)
-        calibration["mean"] = samples.update_calibration(calibration["mean"], mean, truth)
-        calibration["sample_average"] = samples.update_calibration(calibration["sample_average"], sampled.mean(0), truth)
-        calibration["mean_unweighted"] = samples.update_calibration(calibration["mean_unweighted"], unweighted, truth)
-        calibration["sample_average_unweighted"] = samples.update_calibration(
-            calibration["sample_average_unweighted"], unweight_probability(sampled, pos_weight).mean(0), truth)
+        probabilities = {"mean": mean, "sample_average": sampled.mean(0), "mean_unweighted": unweighted,
+                         "sample_average_unweighted": unweight_probability(sampled, pos_weight).mean(0)}
+        calibration = {kind: samples.update_calibration(calibration[kind], probabilities[kind], truth) for kind in CALIBRATED}
         done += len(batch["index"])
         progress(done, len(split))
     stack = lambda parts: jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
@@ -123,7 +121,7 @@ def calibration_row(label: str, counts: samples.CalibrationCounts) -> dict:
 
 
 def _cells(values, fmt=".3f") -> str:
-    return " | ".join("n/a" if v != v else format(v, fmt) for v in values)
+    return " | ".join(common._format(float(v), fmt) for v in values)
 
 
 def diversity_markdown(rows: list[dict], num_samples: int, title: str) -> str:
@@ -185,9 +183,11 @@ def headline(rows: list[dict], calibration: list[dict]) -> dict:
 
 
 def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variants=("ours_all",), seed: int = 0,
-        log=print) -> tuple[str, str, dict]:
+        log=print, not_learned: dict | None = None) -> tuple[str, str, dict]:
     """The diversity and calibration tables (markdown) of the forecaster ``variants`` and of
-    ``baselines``, and each variant's `headline`."""
+    ``baselines``, and each variant's `headline`. not_learned: a dict the calibration rows of the
+    baselines that are not learned go into, and are taken from when there (the same for every
+    training seed: pass one dict to the runs of several seeds)."""
     common.ensure_dataset(setup, log)
     split = common.report_split(setup)
     where = f"{setup.name} config, {len(split)} {split.split} sequences"
@@ -202,7 +202,14 @@ def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variant
                 for kind, name in CALIBRATED.items()]
         headlines[variant] = headline(rows_of[variant], mine)
         calibration += mine
-    calibration += [calibration_row(compare_ogm.LABELS[m], baseline_calibration(setup, m, split, log)) for m in baselines]
+    not_learned = {} if not_learned is None else not_learned
+    for method in baselines:
+        row = not_learned.get(method)
+        if row is None:
+            row = calibration_row(compare_ogm.LABELS[method], baseline_calibration(setup, method, split, log))
+            if method in study.NOT_LEARNED:  # the same for every training seed
+                not_learned[method] = row
+        calibration.append(row)
     diversity_md = "\n".join(diversity_md)
     calibration_md = calibration_markdown(calibration, f"Calibration ({where})")
     out = setup.out / "futures"
@@ -269,9 +276,10 @@ def main(argv=None):
         print(calibration_md)
         print(f"tables and the reliability diagram in {setup.out / 'futures'}")
         return
-    per_seed = {}
+    per_seed, not_learned = {}, {}
     for seed in args.seeds:
-        _, _, per_seed[seed] = run(common.seeded(setup, seed), args.samples, args.baselines, args.variants)
+        _, _, per_seed[seed] = run(common.seeded(setup, seed), args.samples, args.baselines, args.variants,
+                                   not_learned=not_learned)
     markdown = seeds_markdown(per_seed, args.samples, f"Sampled futures and calibration over seeds ({setup.name} config)")
     if common.is_primary():
         (setup.out / "futures.md").write_text(markdown)
