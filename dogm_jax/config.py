@@ -43,6 +43,9 @@ class TrainConfig:
     this run, whichever comes first; None = no limit.
     kl_free_bits: the forecaster's KL free bits, nats per latent dimension (0: the paper's loss;
       `dogm_jax.models.losses.forecast_loss`).
+    kl_warmup_steps: KL annealing, lambda_kl ramped from 0 over this many steps (0: the paper's
+      constant weight; `dogm_jax.models.losses.LossConfig.at_step`). Validation losses use the
+      full weight.
     """
 
     batch_size: int = 6
@@ -56,6 +59,7 @@ class TrainConfig:
     lambda_bce: float = 1.0
     lambda_kl: float = 0.005
     kl_free_bits: float = 0.0
+    kl_warmup_steps: int = 0
     semantic_source: str = "annotations"
     target: str = "perceived"
     seed: int = 0
@@ -70,7 +74,8 @@ class TrainConfig:
         check_fields(self, {
             "batch_size": integer(1), "epochs": integer(1), "learning_rate": positive, "schedule": one_of(*SCHEDULES),
             "warmup_steps": integer(0), "grad_clip": optional(positive), "weight_decay": number(0), "pos_weight": positive,
-            "lambda_bce": number(0), "lambda_kl": number(0), "kl_free_bits": number(0), "semantic_source": one_of(*SEMANTIC_SOURCES),
+            "lambda_bce": number(0), "lambda_kl": number(0), "kl_free_bits": number(0), "kl_warmup_steps": integer(0),
+            "semantic_source": one_of(*SEMANTIC_SOURCES),
             "target": one_of(*TARGETS), "seed": integer(0), "log_every_steps": integer(1),
             "checkpoint_every_steps": integer(1), "keep_checkpoints": integer(1), "max_steps": optional(integer(1)),
             "max_seconds": optional(positive)})

@@ -2,6 +2,7 @@
 equivalence, exact resumption, determinism, signals and non-finite losses."""
 
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -117,6 +118,22 @@ def test_loss_matches_a_hand_computation_and_kl_is_non_negative():
     grad = jax.grad(lambda mu: losses.forecast_loss({**outputs, "future_mu": mu}, targets, kl_free_bits=float(floor))[0])(
         jnp.asarray(mu_f, jnp.float32))
     assert float(grad[0, low]) == 0.0 and float(grad[0, 1 - low]) != 0.0
+
+
+def test_kl_warmup_ramps_the_kl_weight_inside_the_train_step():
+    config = steps.LossConfig(lambda_kl=0.01, kl_warmup_steps=4)
+    assert [float(config.at_step(s).lambda_kl) for s in (0, 1, 2, 4, 9)] == pytest.approx([0.0, 0.0025, 0.005, 0.01, 0.01])
+    assert steps.LossConfig(lambda_kl=0.01).at_step(0) == steps.LossConfig(lambda_kl=0.01)  # no warm-up: unchanged
+    # The train step uses the weight of its own step: its loss is the BCE alone at step 0 of the
+    # warm-up, BCE + lambda_k KL once the warm-up is over.
+    graphdef, state = steps.create_state(TINY_MODEL, optax.sgd(1e-2), seed=0)
+    train_step = jax.jit(functools.partial(steps.train_step, graphdef=graphdef, tx=optax.sgd(1e-2), model_config=TINY_MODEL,
+                                           loss_config=config))
+    batch = random_batch(np.random.default_rng(5), batch=2, density=0.05)
+    for at, weight in ((0, 0.0), (2, 0.005), (4, 0.01)):
+        metrics = train_step(state._replace(step=jnp.asarray(at, jnp.int32)), batch)[1]
+        assert float(metrics["kl"]) > 0
+        assert float(metrics["loss"]) == pytest.approx(float(metrics["bce"]) + weight * float(metrics["kl"]), rel=1e-6, abs=1e-9)
 
 
 def test_gradients_are_finite_and_a_tiny_batch_is_overfit():

@@ -222,7 +222,8 @@ def sample_futures(model: Forecaster, x, map_image, key, num_samples: int):
 
 def _loss(model: Forecaster, batch: dict, noise, loss_config, mode: str):
     outputs = model(batch["x"], batch["map"], batch["y"], mode=mode, noise=noise)
-    loss, parts = forecast_loss(outputs, batch["y"], **loss_config._asdict())
+    loss, parts = forecast_loss(outputs, batch["y"], pos_weight=loss_config.pos_weight, lambda_bce=loss_config.lambda_bce,
+                                lambda_kl=loss_config.lambda_kl, kl_free_bits=loss_config.kl_free_bits)
     return loss, parts, outputs["logits"]
 
 

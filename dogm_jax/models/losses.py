@@ -100,10 +100,22 @@ def ogm_loss(outputs: dict, future_dogm, *, objective: str, decouple_weight: flo
 
 
 class LossConfig(NamedTuple):
-    """The loss weights: BCE positive weight, lambda_b and lambda_k (the paper's 5, 1, 0.005), and
-    the forecaster's KL free bits per latent dimension (0: the paper's; see `forecast_loss`)."""
+    """The loss weights: BCE positive weight, lambda_b and lambda_k (the paper's 5, 1, 0.005), the
+    forecaster's KL free bits per latent dimension (0: the paper's; see `forecast_loss`) and its
+    KL warm-up (0: none, the paper's; see `at_step`)."""
 
     pos_weight: float = 5.0
     lambda_bce: float = 1.0
     lambda_kl: float = 0.005
     kl_free_bits: float = 0.0
+    kl_warmup_steps: int = 0
+
+    def at_step(self, step) -> "LossConfig":
+        """The weights of optimiser step ``step`` (an int or a traced scalar): KL annealing
+        (Bowman et al. 2016) ramps lambda_k linearly from 0 at step 0 to its value at
+        ``kl_warmup_steps``, so the decoder learns to use the latent before the KL term can close
+        it; afterwards (and with no warm-up) the weights are unchanged."""
+        if self.kl_warmup_steps <= 0:
+            return self
+        ramp = jnp.minimum(1.0, jnp.asarray(step, jnp.float32) / self.kl_warmup_steps)
+        return self._replace(lambda_kl=self.lambda_kl * ramp)

@@ -82,7 +82,8 @@ def evaluate(state, graphdef, dataset: SequenceDataset, config: ExperimentConfig
 
 
 def _loss_config(t: TrainConfig) -> LossConfig:
-    return LossConfig(pos_weight=t.pos_weight, lambda_bce=t.lambda_bce, lambda_kl=t.lambda_kl, kl_free_bits=t.kl_free_bits)
+    return LossConfig(pos_weight=t.pos_weight, lambda_bce=t.lambda_bce, lambda_kl=t.lambda_kl, kl_free_bits=t.kl_free_bits,
+                      kl_warmup_steps=t.kl_warmup_steps)
 
 
 def make_tx(t: TrainConfig, steps_per_epoch: int):

@@ -91,7 +91,7 @@ def train_step(state: TrainState, batch: dict, *, graphdef, tx, model_config, lo
     key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     noise = sample_noise(key, batch["index"], family_of(model_config).noise_dim(model_config))
     (loss, (parts, _)), grads = jax.value_and_grad(_loss, has_aux=True)(state.params, graphdef, batch, noise, model_config,
-                                                                          loss_config, "train")
+                                                                          loss_config.at_step(state.step), "train")
     metrics = {"loss": loss, **parts}
     if axis_name is not None:
         grads = jax.lax.pmean(grads, axis_name)
