@@ -4,7 +4,10 @@
 
 Each ``--dataset`` is ``NAME=FOLDER`` (or just a folder: its dataset name is used). Prints a
 markdown table: share of perceived vehicles moving, perceived vehicles and moving-vehicle area
-per window, ego and vehicle speed percentiles, windows with a slow ego and at junctions.
+per window, ego and vehicle speed percentiles, windows with a slow ego and at junctions, and how
+the future branches (straight / turn / lane change). ``--by-layout`` splits each simulated
+dataset into its scenes at intersections and roundabouts and its highways and through roads
+(`dogm_jax.sim.traffic.scene_layout`).
 """
 
 from __future__ import annotations
@@ -12,18 +15,33 @@ from __future__ import annotations
 import argparse
 import pathlib
 
+from dogm_jax.data.build import sequence_scene_types
 from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.errors import ConfigError
 from dogm_jax.eval.traffic_stats import dataset_step_s, markdown_table, traffic_statistics
+from dogm_jax.sim.traffic import SCENE_LAYOUTS, scene_layout
 from experiments import common
 
 
-def summaries(datasets: list[str], split: str) -> dict[str, dict]:
-    """``NAME=FOLDER`` (or ``FOLDER``) -> that split's `TrafficStats.summary`."""
+def summaries(datasets: list[str], split: str, by_layout: bool = False) -> dict[str, dict]:
+    """``NAME=FOLDER`` (or ``FOLDER``) -> that split's `TrafficStats.summary`; with ``by_layout``
+    one entry per `SCENE_LAYOUTS` entry (``NAME: LAYOUT``) instead."""
     found = {}
     for spec in datasets:
         name, _, folder = spec.rpartition("=") if "=" in spec else ("", "", spec)
         dataset = SequenceDataset(folder, split)
-        found[name or dataset.manifest["config"]["name"]] = traffic_statistics(dataset, dataset_step_s(dataset)).summary()
+        name = name or dataset.manifest["config"]["name"]
+        step_s = dataset_step_s(dataset)
+        if not by_layout:
+            found[name] = traffic_statistics(dataset, step_s).summary()
+            continue
+        types = sequence_scene_types(dataset)
+        if types is None:
+            raise ConfigError(f"--by-layout: {folder} is a recorded dataset (no scene types); leave it out or drop --by-layout")
+        for layout in SCENE_LAYOUTS:
+            indices = [i for i, t in enumerate(types) if scene_layout(t) == layout]
+            if indices:
+                found[f"{name}: {layout}"] = traffic_statistics(dataset, step_s, indices).summary()
     return found
 
 
@@ -33,8 +51,10 @@ def main(argv=None):
     parser.add_argument("--dataset", action="append", required=True, metavar="NAME=FOLDER", help="a built dataset (repeatable)")
     parser.add_argument("--split", default="val", help="which split (default: %(default)s)")
     parser.add_argument("--out", help="also write the table to this markdown file")
+    parser.add_argument("--by-layout", action="store_true",
+                        help="split simulated datasets into intersections / roundabouts and highways / through roads")
     args = parser.parse_args(argv)
-    table = markdown_table(summaries(args.dataset, args.split))
+    table = markdown_table(summaries(args.dataset, args.split, args.by_layout))
     print(table)
     if args.out:
         pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,7 @@ from conftest import TINY
 from test_train import TINY_MODEL
 
 from dogm_jax.config import ExperimentConfig, TrainConfig
-from dogm_jax.data.build import build_dataset
+from dogm_jax.data.build import build_dataset, make_source, sequence_scene_types
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval.traffic_stats import (
     MANEUVERS,
@@ -22,6 +22,8 @@ from dogm_jax.eval.traffic_stats import (
     window_traffic,
 )
 from dogm_jax.models.ogm import OGMConfig
+from dogm_jax.sim.scene import draw_recipe
+from dogm_jax.sim.traffic import SCENE_LAYOUTS, scene_layout
 from experiments import common, cross_world, traffic_stats
 
 
@@ -116,6 +118,17 @@ def test_a_dataset_builds_on_the_sumo_world_with_its_traffic_fields(sumo_tiny_da
     assert dataset_step_s(train) == pytest.approx(0.5)
     summary = traffic_statistics(train, dataset_step_s(train)).summary()
     assert summary["windows"] == len(train) and 0.0 <= summary["moving_share"] <= 1.0
+    # Each sequence's scene type is its scene's recipe (redrawn from the seed, not simulated).
+    types = sequence_scene_types(train)
+    source = make_source(config)
+    assert types == [draw_recipe(config.sim, source.scene_seed(train.window(i)[0])).traffic.scene_type for i in range(len(train))]
+    assert set(types) <= {"sumo-grid", "sumo-freeway"}
+    assert {scene_layout("sumo-grid"), scene_layout("sumo-freeway")} == set(SCENE_LAYOUTS)
+    with pytest.raises(ValueError, match="unknown scene type"):
+        scene_layout("sumo-motorway")
+    # Statistics of a subset are those of its sequences alone.
+    subset = traffic_statistics(train, dataset_step_s(train), indices=[1]).summary()
+    assert subset["windows"] == 1 and subset["perceived_per_window"] == traffic_statistics(train, dataset_step_s(train)).perceived[1]
 
 
 def test_traffic_script_and_the_cross_world_study_at_a_tiny_size(tiny_dataset, sumo_tiny_dataset, tmp_path, capsys):
@@ -125,6 +138,9 @@ def test_traffic_script_and_the_cross_world_study_at_a_tiny_size(tiny_dataset, s
                         "--out", str(tmp_path / "stats.md")])
     printed = capsys.readouterr().out
     assert "| figure | highway-env | sumo |" in printed and (tmp_path / "stats.md").read_text().startswith("| figure |")
+    traffic_stats.main(["--dataset", f"sumo={sumo_root}", "--split", "train", "--by-layout"])
+    columns = [c.strip() for c in capsys.readouterr().out.splitlines()[0].strip("|").split("|")][1:]
+    assert columns and all(c.startswith("sumo: ") and c.removeprefix("sumo: ") in SCENE_LAYOUTS for c in columns)
 
     train = TrainConfig(batch_size=2, epochs=1, learning_rate=1e-3, log_every_steps=1, checkpoint_every_steps=100, max_steps=1)
     ogm = lambda kind: OGMConfig(kind=kind, grid_size=32, patch=4, hidden=8, num_layers=1, kernel=3, heads=2, attention_window=2)

@@ -449,6 +449,21 @@ def make_source(config: BuildConfig) -> SceneSource:
     return SimSource(config.num_train_scenes + config.num_val_scenes + config.num_test_scenes, config.seed, config.sim)
 
 
+def sequence_scene_types(dataset) -> list[str] | None:
+    """The simulated scene type (`dogm_jax.sim.traffic.ALL_SCENE_TYPES`) of every sequence of a
+    `SequenceDataset` split, from its manifest's config and its shards' window lists (the scene's
+    recipe is redrawn from its seed; nothing is simulated); None for a recorded (nuScenes) dataset."""
+    config = config_from_json(dataset.manifest["config"])
+    if config.source != "sim":
+        return None
+    from dogm_jax.sim.scene import draw_recipe
+
+    source = make_source(config)
+    names = [dataset.window(index)[0] for index in range(len(dataset))]
+    types = {name: draw_recipe(config.sim, source.scene_seed(name)).traffic.scene_type for name in set(names)}
+    return [types[name] for name in names]
+
+
 def split_scenes(config: BuildConfig, source: SceneSource) -> dict[str, list[str]]:
     """Train / val [/ test] scene names (splits are by scene, never by window)."""
     names = list(source.scene_names())

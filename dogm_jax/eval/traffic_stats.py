@@ -101,10 +101,11 @@ def window_traffic(raw: dict, step_s: float) -> tuple[dict, np.ndarray]:
     return figures, speeds
 
 
-def traffic_statistics(dataset, step_s: float) -> TrafficStats:
-    """Statistics of every sequence of a `SequenceDataset` split (reads only `TRAFFIC_FIELDS`)."""
+def traffic_statistics(dataset, step_s: float, indices=None) -> TrafficStats:
+    """Statistics of the sequences ``indices`` (default: all) of a `SequenceDataset` split (reads
+    only `TRAFFIC_FIELDS`)."""
     rows, speeds = [], []
-    for index in range(len(dataset)):
+    for index in range(len(dataset)) if indices is None else indices:
         figures, vehicle_speeds = window_traffic(dataset.raw(index, fields=TRAFFIC_FIELDS), step_s)
         rows.append(figures)
         speeds.append(vehicle_speeds)

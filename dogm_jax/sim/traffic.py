@@ -35,6 +35,18 @@ SUMO_SCENE_TYPES = ("sumo-freeway", "sumo-grid", "sumo-arterial", "sumo-roundabo
 ALL_SCENE_TYPES = (*SCENE_TYPES, *SUMO_SCENE_TYPES)
 # Scene types whose roads are urban streets: parked cars, sidewalks, pedestrians, buildings.
 URBAN_SCENE_TYPES = ("urban", "intersection", "roundabout", "sumo-grid", "sumo-arterial", "sumo-roundabout")
+# Where the future branches: scene types whose roads meet at intersections or roundabouts (a
+# vehicle chooses among exits: its route's, drawn at random per vehicle) against those of
+# through roads (freeways, their ramps, two-way streets: lane changes, merges, an off-ramp).
+JUNCTION_SCENE_TYPES = ("intersection", "roundabout", "sumo-grid", "sumo-arterial", "sumo-roundabout")
+SCENE_LAYOUTS = ("intersection / roundabout", "highway / through road")
+
+
+def scene_layout(scene_type: str) -> str:
+    """The `SCENE_LAYOUTS` entry of a scene type (one of `ALL_SCENE_TYPES`)."""
+    if scene_type not in ALL_SCENE_TYPES:
+        raise ValueError(f"unknown scene type {scene_type!r}; expected one of {ALL_SCENE_TYPES}")
+    return SCENE_LAYOUTS[0] if scene_type in JUNCTION_SCENE_TYPES else SCENE_LAYOUTS[1]
 
 
 @dataclasses.dataclass(frozen=True)
