@@ -225,6 +225,8 @@ def report_split(setup: Setup) -> SequenceDataset:
 
 
 FREE_BITS = 0.25  # nats per latent dimension of the ``ours_all_free_bits`` variant
+KL_WARMUP_STEPS = 120  # the ``ours_all_kl_warmup`` variant's KL annealing: half the study's 240-step budget
+LARGE_LATENT_FACTOR = 4  # the ``ours_all_large_latent`` variant: this many times the config's latent_dim
 
 
 def variant(setup: Setup, name: str) -> ExperimentConfig:
@@ -232,7 +234,10 @@ def variant(setup: Setup, name: str) -> ExperimentConfig:
 
     - ``ours_all`` / ``ours_detector_all``: the forecaster trained on all annotated vehicles with
       annotation / simulated-detector semantics (Table I); ``ours_all_free_bits``: ``ours_all``
-      with ``FREE_BITS`` nats of KL free bits per latent dimension (`experiments.futures`);
+      with ``FREE_BITS`` nats of KL free bits per latent dimension, ``ours_all_kl_warmup`` with the
+      KL weight ramped up over ``KL_WARMUP_STEPS``, ``ours_all_large_latent`` with
+      ``LARGE_LATENT_FACTOR`` times the latent dimensions (the fixes for posterior collapse that
+      `experiments.futures` compares);
     - ``ours``, ``dogm``, ``dogm_map``, ``dogm_semantics``: the ablation (Table II), trained on
       perceived vehicles; ``ours`` is DOGM + map + semantics;
     - ``predrnn`` / ``taa_convlstm`` / ``lmc_memory``: the OGM baselines (trained on the filter's
@@ -243,6 +248,8 @@ def variant(setup: Setup, name: str) -> ExperimentConfig:
     forecaster = {
         "ours_all": (dict(), dict(target="all")),
         "ours_all_free_bits": (dict(), dict(target="all", kl_free_bits=FREE_BITS)),
+        "ours_all_kl_warmup": (dict(), dict(target="all", kl_warmup_steps=KL_WARMUP_STEPS)),
+        "ours_all_large_latent": (dict(latent_dim=LARGE_LATENT_FACTOR * base.model.latent_dim), dict(target="all")),
         "ours_detector_all": (dict(), dict(target="all", semantic_source="detector")),
         "ours": (dict(), dict()),
         "dogm": (dict(use_map=False, use_semantics=False), dict()),

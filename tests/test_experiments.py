@@ -13,6 +13,7 @@ from test_train import TINY_MODEL
 from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.errors import ConfigError
 from dogm_jax.models.ogm import OGMConfig
+from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from experiments import ablation, common, compare_ogm, demo, figures, futures, postprocess_figure, study
 
 
@@ -99,8 +100,15 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     assert not any("training " in line for line in log)
     assert "best of 3 IoU@0.5" in diversity and "(1 sequences)" in diversity and "PredRNN v2" in calibration
     saved_rows = json.loads((seed0.out / "futures" / "calibration.json").read_text())
-    ours = [f"Ours (the paper's loss), {name.format(k=3)}" for name in futures.CALIBRATED.values()]
+    recalibration = saved_rows[len(futures.CALIBRATED) - 1]
+    # The recalibration was chosen on val among the candidates, up to the full undo (pos_weight 5).
+    assert recalibration["weights"][0] == 1.0 and recalibration["weights"][-1] == 5.0
+    assert recalibration["weight"] in recalibration["weights"] and len(recalibration["val_max_ece"]) == len(recalibration["weights"])
+    assert headlines["ours_all"]["recalibration_weight"] == recalibration["weight"]
+    ours = [f"Ours (the paper's loss), {name.format(k=3, w=recalibration['weight'])}" for name in futures.CALIBRATED.values()]
     assert [r["method"] for r in saved_rows] == ours + [compare_ogm.LABELS[m] for m in futures.BASELINES]
+    # The test sequence's scene layout is known (a simulated dataset): it is one of the groups.
+    assert sum(f"**{layout}** (1 sequences)" in diversity for layout in SCENE_LAYOUTS) == 1
     assert all(0.0 <= e <= 1.0 for r in saved_rows for e in r["ece"])
     assert (seed0.out / "futures" / "reliability.png").stat().st_size > 10_000
     assert 0.0 <= headlines["ours_all"]["best_iou_2.5s"] <= 1.0

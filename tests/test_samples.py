@@ -113,6 +113,17 @@ def test_constant_predictor_ece_by_hand():
         samples.expected_calibration_error(counts, min_probability=1.0)
 
 
+def test_recalibration_keeps_the_most_soft_iou_within_the_target_ece():
+    max_ece = [0.06, 0.045, 0.03, 0.01]  # candidates: no correction ... the full undo
+    soft_iou = [0.050, 0.048, 0.044, 0.037]
+    assert samples.select_recalibration(max_ece, soft_iou, 0.05) == 1
+    assert samples.select_recalibration(max_ece, soft_iou, 0.07) == 0
+    assert samples.select_recalibration(max_ece, soft_iou, 0.001) == 3  # none within: the lowest ECE
+    assert samples.select_recalibration([np.nan, 0.04], [0.9, 0.1], 0.05) == 1  # NaN is not within
+    with pytest.raises(ValueError, match="matching"):
+        samples.select_recalibration([0.1], [0.1, 0.2], 0.05)
+
+
 def test_sampled_futures_do_not_depend_on_the_batching(tiny_dataset):
     import optax
     from test_train import TINY_MODEL

@@ -24,6 +24,7 @@ frequency per bin; the expected calibration error is ``sum_b (n_b / n) |mean p_b
 Almost every cell is empty road predicted near 0, which makes the plain ECE small for any
 sensible model; `expected_calibration_error` with ``min_probability=0.1`` weighs only the bins
 from 0.1 up (the cells a model calls possibly occupied), where calibration matters to a user.
+`select_recalibration` picks a post-hoc correction of the probabilities on a validation split.
 """
 
 from __future__ import annotations
@@ -169,3 +170,20 @@ def expected_calibration_error(counts: CalibrationCounts, min_probability: float
     total = cells.sum(-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total > 0, (cells * gap).sum(-1) / total, np.nan)
+
+
+def select_recalibration(max_ece, soft_iou, target_ece: float) -> int:
+    """The index of the recalibration to use, chosen on a validation split: of the candidates
+    whose largest per-step ECE is within ``target_ece``, the one with the highest mean soft-IoU
+    (soft-IoU rewards inflated probabilities, ECE penalises them: this keeps as much of the first
+    as the second allows); if none is within it, the one with the lowest ECE.
+
+    max_ece, soft_iou: ``(W,)`` per candidate (NaN ECE counts as not within).
+    """
+    max_ece, soft_iou = np.asarray(max_ece, np.float64), np.asarray(soft_iou, np.float64)
+    if max_ece.shape != soft_iou.shape or max_ece.ndim != 1 or not len(max_ece):
+        raise ValueError(f"max_ece and soft_iou must be matching non-empty (W,) arrays, got {max_ece.shape} and {soft_iou.shape}")
+    within = np.nan_to_num(max_ece, nan=np.inf) <= target_ece
+    if within.any():
+        return int(np.argmax(np.where(within, soft_iou, -np.inf)))
+    return int(np.nanargmin(max_ece))
