@@ -130,6 +130,9 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     assert setup.base.train.max_steps is None and setup.base.train.epochs == 60  # by steps: 60 epochs of 8
     assert common.load_setup("experiments/configs/medium.py").base.data.num_test_scenes == 40
     assert common.variant(setup, "dogm").model.use_map is False
+    assert common.variant(setup, "ours_all_large_latent").model.latent_dim == common.LARGE_LATENT_FACTOR * setup.base.model.latent_dim
+    warmup = common.variant(setup, "ours_all_kl_warmup")
+    assert warmup.train.kl_warmup_steps == common.KL_WARMUP_STEPS and warmup.train.target == "all" and warmup.model == setup.base.model
     assert common.variant(setup, "predrnn").model.grid_size == setup.base.model.grid_size
     assert common.variant(setup, "ours_detector_all").train.semantic_source == "detector"
     by_steps = common.load_setup("experiments/configs/quick.py", train_steps=50, train_seconds=300)
