@@ -119,11 +119,9 @@ def forecaster_scores(setup: common.Setup, variant: str, split, num_samples: int
         done += len(batch["index"])
         progress(done, len(split))
     stack = lambda parts: jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
-    types = sequence_scene_types(split)
     return {"trained": trained, "mean_counts": stack(mean_counts), "unweighted_counts": stack(unweighted_counts),
             "recalibrated_counts": stack(recalibrated_counts), "scores": stack(scores),
-            "at_junction": np.concatenate(junction), "calibration": calibration, "recalibration": recalibration,
-            "layout": None if types is None else np.asarray([scene_layout(t) for t in types])}
+            "at_junction": np.concatenate(junction), "calibration": calibration, "recalibration": recalibration}
 
 
 def baseline_calibration(setup: common.Setup, method: str, split, log=print) -> samples.CalibrationCounts:
@@ -140,14 +138,14 @@ def baseline_calibration(setup: common.Setup, method: str, split, log=print) -> 
     return counts
 
 
-def diversity_rows(result: dict) -> list[dict]:
+def diversity_rows(result: dict, layouts=None) -> list[dict]:
     """One row per sequence group (all, at a junction, elsewhere, and each `SCENE_LAYOUTS` entry
-    where the scene types are known): the mean forecast's pooled scores beside
-    `samples.summarize_samples`."""
+    where the scene layouts are known: ``layouts``, ``(N,)`` str per sequence of the split, or
+    None): the mean forecast's pooled scores beside `samples.summarize_samples`."""
     junction = result["at_junction"]
     groups = [("all", np.ones_like(junction)), ("at a junction", junction), ("elsewhere", ~junction)]
-    if result["layout"] is not None:
-        groups += [(layout, result["layout"] == layout) for layout in SCENE_LAYOUTS]
+    if layouts is not None:
+        groups += [(layout, layouts == layout) for layout in SCENE_LAYOUTS]
     pooled = lambda counts, where: type(counts)(*(np.asarray(leaf)[where].sum(0) for leaf in counts))
     rows = []
     for group, where in groups:
@@ -259,11 +257,13 @@ def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variant
     common.ensure_dataset(setup, log)
     split = common.report_split(setup)
     where = f"{setup.name} config, {len(split)} {split.split} sequences"
+    types = sequence_scene_types(split)  # a property of the split: found once for every variant
+    layouts = None if types is None else np.asarray([scene_layout(t) for t in types])
     diversity_md, calibration, rows_of, headlines, drawn = [], [], {}, {}, []
     for variant in variants:
         result = forecaster_scores(setup, variant, split, num_samples, seed, log)
         label = VARIANT_LABELS.get(variant, variant)
-        rows_of[variant] = diversity_rows(result)
+        rows_of[variant] = diversity_rows(result, layouts)
         diversity_md.append(diversity_markdown(rows_of[variant], num_samples,
                                                f"Sampled futures: {label} ({where}, model {result['trained'].checkpoint})"))
         weight = result["recalibration"]["weight"]
