@@ -25,7 +25,7 @@ import pathlib
 import sys
 import typing
 
-from dogm_jax.checks import Rule, check_fields, instance_of, integer, number, one_of, optional, text
+from dogm_jax.checks import Rule, check_fields, flag, instance_of, integer, number, one_of, optional, text
 from dogm_jax.data.build import BuildConfig, config_from_json
 from dogm_jax.data.schema import SEMANTIC_SOURCES, TARGETS
 from dogm_jax.errors import ConfigError
@@ -46,6 +46,9 @@ class TrainConfig:
     kl_warmup_steps: KL annealing, lambda_kl ramped from 0 over this many steps (0: the paper's
       constant weight; `dogm_jax.models.losses.LossConfig.at_step`). Validation losses use the
       full weight.
+    augment_mirror: mirror each training sequence left-right with probability 1/2 per epoch
+      (`dogm_jax.data.loader.mirror_sample`; not in the paper, which trains on 6 times our quick
+      data): twice the scenes a small dataset shows. Validation and test are never mirrored.
     """
 
     batch_size: int = 6
@@ -60,6 +63,7 @@ class TrainConfig:
     lambda_kl: float = 0.005
     kl_free_bits: float = 0.0
     kl_warmup_steps: int = 0
+    augment_mirror: bool = False
     semantic_source: str = "annotations"
     target: str = "perceived"
     seed: int = 0
@@ -75,6 +79,7 @@ class TrainConfig:
             "batch_size": integer(1), "epochs": integer(1), "learning_rate": positive, "schedule": one_of(*SCHEDULES),
             "warmup_steps": integer(0), "grad_clip": optional(positive), "weight_decay": number(0), "pos_weight": positive,
             "lambda_bce": number(0), "lambda_kl": number(0), "kl_free_bits": number(0), "kl_warmup_steps": integer(0),
+            "augment_mirror": flag(),
             "semantic_source": one_of(*SEMANTIC_SOURCES),
             "target": one_of(*TARGETS), "seed": integer(0), "log_every_steps": integer(1),
             "checkpoint_every_steps": integer(1), "keep_checkpoints": integer(1), "max_steps": optional(integer(1)),

@@ -13,9 +13,10 @@ from dogm_jax import geometry
 from dogm_jax.data import build, raster
 from dogm_jax.data.build import box_perceived, build_dataset, merge_dataset, window_starts
 from dogm_jax.data.frames import boxes_to_frame, world_to_frame
-from dogm_jax.data.loader import DatasetError, SequenceDataset, vehicle_masks
+from dogm_jax.data.loader import DatasetError, SequenceDataset, check_mirrorable, mirror_sample, vehicle_masks
 from dogm_jax.data.schema import FIELDS
 from dogm_jax.data.semantics import semantic_channel
+from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 from dogm_jax.sim.scene import SimSource
 
@@ -232,6 +233,60 @@ def test_loader_shuffles_deterministically_and_slices_per_process(built):
     assert batch["x"].shape == (2, 10, 32, 32, 4) and batch["y"].shape == (2, 6, 32, 32, 1)
     with pytest.raises(ValueError, match="semantic_source"):
         next(ds.batches(1, semantic_source="lidar"))
+
+
+def test_mirrored_directions_follow_the_negated_heading():
+    headings = np.linspace(-np.pi, np.pi, 37)
+    turns = (raster.mirrored_direction_code(raster.direction_code(headings)) - raster.direction_code(-headings)) / 0.9
+    np.testing.assert_allclose(np.minimum(turns % 1.0, -turns % 1.0), 0.0, atol=1e-12)  # (0.1 and 1.0: one heading)
+    # By hand: ahead (0.325) and oncoming (0.775) stay; right (0.1) becomes left (0.55); ahead-left
+    # (45 deg: 0.4375) becomes ahead-right (-45 deg: 0.2125); off lanes stays 0.
+    np.testing.assert_allclose(raster.mirrored_direction_code(np.array([0.325, 0.775, 0.1, 0.4375, 0.0])),
+                               [0.325, 0.775, 0.55, 0.2125, 0.0], atol=1e-12)
+
+
+def test_a_mirrored_sequence_is_the_same_scene_seen_in_a_mirror(built):
+    root, _ = built
+    ds = SequenceDataset(root, "train")
+    sample = next(s for s in (ds[i] for i in range(len(ds))) if (s["vehicle_id"] >= 0).any())
+    mirrored = mirror_sample(sample)
+    # Every grid's columns (grid frame y) reversed ...
+    for key in ("x", "y", "future_dogm", "other", "target_all"):
+        np.testing.assert_array_equal(mirrored[key], np.flip(sample[key], axis=2))
+    np.testing.assert_array_equal(mirrored["drivable"], sample["drivable"][:, ::-1])
+    np.testing.assert_array_equal(mirrored["map"][..., :2], sample["map"][:, ::-1, :2])
+    # ... and the boxes mirrored with them: the mirrored boxes rasterise to the mirrored vehicle
+    # masks, cell for cell, so the targets and the boxes that retention reads stay one scene.
+    grid = ds.network_grid
+    masks, mirrored_masks = vehicle_masks(sample, grid), vehicle_masks(mirrored, grid)
+    assert masks.sum() > 0
+    np.testing.assert_array_equal(mirrored_masks, masks[..., ::-1])
+    np.testing.assert_array_equal(mirrored["ego_box"][:, 1], -sample["ego_box"][:, 1])
+    # Twice is the identity (the map's direction codes up to float rounding); the input is unchanged.
+    twice = mirror_sample(mirrored)
+    for key, value in sample.items():
+        np.testing.assert_allclose(twice[key], value, atol=1e-6, err_msg=key)
+    assert not np.array_equal(mirrored["x"], sample["x"])
+
+
+def test_the_mirror_augmentation_mirrors_half_the_sequences_whatever_the_batching(built):
+    root, _ = built
+    ds = SequenceDataset(root, "train")
+    plain = {int(b["index"][0]): b["x"][0] for b in ds.batches(1, seed=0, epoch=0, prefetch=0)}
+    def mirrored_indices(batches):
+        return {int(i) for b in batches for i, x in zip(b["index"], b["x"]) if not np.array_equal(x, plain[int(i)])}
+    one = mirrored_indices(ds.batches(1, seed=0, epoch=0, mirror=True))
+    assert one == mirrored_indices(ds.batches(2, seed=0, epoch=0, mirror=True, prefetch=0))
+    halves = [mirrored_indices(ds.batches(1, seed=0, epoch=0, mirror=True, process_index=p, process_count=2)) for p in (0, 1)]
+    assert halves[0] | halves[1] == one
+    for index in one:
+        np.testing.assert_array_equal(mirror_sample(ds[index])["x"], ds[index]["x"][:, :, ::-1])
+    # Over epochs each sequence is mirrored about half the time.
+    counts = [len(mirrored_indices(ds.batches(1, seed=0, epoch=e, mirror=True))) for e in range(40)]
+    assert 0.3 < np.mean(counts) / len(ds) < 0.7
+    assert not mirrored_indices(ds.batches(1, seed=0, epoch=0, mirror=False))
+    with pytest.raises(ConfigError, match="augment_mirror=false"):
+        check_mirrorable(GridSpec(-10.0, 50.0, -20.0, 30.0, 1.0))
 
 
 def test_batched_filtering_agrees_with_one_window_at_a_time():

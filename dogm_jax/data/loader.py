@@ -23,6 +23,7 @@ import threading
 import numpy as np
 
 from dogm_jax import geometry
+from dogm_jax.data import raster
 from dogm_jax.data.schema import (
     FIELDS,
     SCHEMA_VERSION,
@@ -34,6 +35,7 @@ from dogm_jax.data.schema import (
     field_shapes,
     file_sha256,
 )
+from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 
@@ -195,7 +197,8 @@ class SequenceDataset:
 
     def batches(self, batch_size: int, seed: int = 0, epoch: int = 0, shuffle: bool = True,
                 drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
-                prefetch: int = 2, semantic_source: str = "annotations", target: str = "perceived", skip: int = 0):
+                prefetch: int = 2, semantic_source: str = "annotations", target: str = "perceived", skip: int = 0,
+                mirror: bool = False):
         """Iterate over batches of decoded sequences (see `decode`), stacked on a leading axis,
         plus ``index`` ``(B,)``: the sequences' positions in the split.
 
@@ -208,7 +211,9 @@ class SequenceDataset:
         ``drop_remainder`` (global batches) keeps every process at the same number of batches; without
         it the last global batch is split as far as it goes. ``prefetch`` batches are prepared by a
         background thread. ``skip`` drops the first batches of the epoch without reading them (a
-        resumed run continues mid-epoch).
+        resumed run continues mid-epoch). ``mirror`` (training augmentation): each sequence is
+        mirrored left-right (`mirror_sample`) with probability 1/2, drawn per sequence from
+        ``(seed, epoch)``, so the choice does not depend on the batching or the process count.
         """
         if batch_size < 1 or process_count < 1 or not 0 <= process_index < process_count:
             raise ValueError(f"batches needs batch_size >= 1 and 0 <= process_index < process_count, got "
@@ -219,9 +224,13 @@ class SequenceDataset:
         mine = slice(process_index * batch_size, (process_index + 1) * batch_size)
         chunks = [order[i : i + global_size][mine] for i in range(0, stop, global_size)][skip:]
         chunks = [chunk for chunk in chunks if len(chunk)]
+        if mirror:
+            check_mirrorable(self.network_grid)
+        mirrored = np.random.default_rng([seed, epoch, 1]).random(len(self)) < 0.5 if mirror else np.zeros(len(self), bool)
 
         def make(chunk):
             items = [decode(self.raw(int(i)), semantic_source, target) for i in chunk]
+            items = [mirror_sample(item) if mirrored[i] else item for i, item in zip(chunk, items)]
             batch = {key: np.stack([item[key] for item in items]) for key in items[0]}
             batch["index"] = np.asarray(chunk, np.int64)  # positions in this split
             return batch
@@ -282,6 +291,37 @@ def decode(raw: dict[str, np.ndarray], semantic_source: str = "annotations", tar
         "ego_box": raw["ego_box"],
         "at_junction": raw["at_junction"],
     }
+
+
+# The decoded fields' column (grid y) axis; the rest are per-vehicle / per-sequence values.
+_COLUMN_AXIS = {"x": 2, "map": 1, "y": 2, "future_dogm": 2, "drivable": 1, "other": 2, "target_all": 2}
+_BOX_FIELDS = ("vehicle_box", "ego_box")  # (..., 6) boxes (cx, cy, yaw, length, width, height)
+
+
+def check_mirrorable(grid: GridSpec) -> None:
+    """A left-right mirror maps the grid onto itself only if it is symmetric about the heading axis."""
+    if grid.y_min_m != -grid.y_max_m:
+        raise ConfigError(f"mirroring needs a grid symmetric about the heading axis (y_min_m = -y_max_m), got "
+                          f"y in ({grid.y_min_m}, {grid.y_max_m}]; set train.augment_mirror=false for this dataset")
+
+
+def mirror_sample(sample: dict) -> dict:
+    """A decoded sequence (`decode`) mirrored left-right about the grid frame's heading axis
+    (y -> -y): every grid's columns reversed, the map's lane directions negated
+    (`raster.mirrored_direction_code`), boxes at (cx, -cy) with yaw -yaw. The mirrored world
+    drives on the other side of the road: a plausible scene for a forecaster, as right- and
+    left-hand traffic both are (nuScenes records both). Needs a grid symmetric about the heading
+    axis (`check_mirrorable`); the result is a new dict, the input is not changed.
+    """
+    out = dict(sample)
+    for key, axis in _COLUMN_AXIS.items():
+        out[key] = np.flip(sample[key], axis=axis).copy()
+    out["map"][..., 2] = raster.mirrored_direction_code(out["map"][..., 2])
+    for key in _BOX_FIELDS:
+        boxes = np.array(sample[key], copy=True)
+        boxes[..., 1], boxes[..., 2] = -boxes[..., 1], -boxes[..., 2]
+        out[key] = boxes
+    return out
 
 
 def vehicle_masks(sample: dict, grid: GridSpec) -> np.ndarray:

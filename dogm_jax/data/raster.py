@@ -22,6 +22,17 @@ def direction_code(heading_rad) -> np.ndarray:
     return 0.1 + 0.9 * fraction
 
 
+def mirrored_direction_code(code) -> np.ndarray:
+    """The direction channel of a map mirrored left-right (grid frame y -> -y, so heading
+    theta -> -theta): a `direction_code` value maps to the code of the negated heading; 0 (off
+    lanes) stays 0. ``code``: any shape, values in {0} and [0.1, 1]."""
+    code = np.asarray(code)
+    fraction = (code - 0.1) / 0.9  # ((theta + pi/2) mod 2 pi) / 2 pi
+    # -theta + pi/2 = pi - (theta + pi/2), so the fraction f becomes (1/2 - f) mod 1.
+    mirrored = (0.1 + 0.9 * np.mod(0.5 - fraction, 1.0)).astype(code.dtype)
+    return np.where(code > 0, mirrored, code)
+
+
 def map_raster(grid: GridSpec, vector_map: VectorMap, world_to_grid, line_width_m: float = 0.3,
                lane_half_width_m: float = 1.75) -> np.ndarray:
     """The 3-channel map raster ``(H, W, 3)`` float32 in the grid frame.

@@ -230,7 +230,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                 skip = record["batch"] if epoch == record["epoch"] else 0
                 window_start, window_samples = time.perf_counter(), 0
                 batches = train_set.batches(t.batch_size // processes, seed=t.seed, epoch=epoch, skip=skip,
-                                            semantic_source=t.semantic_source, target=t.target,
+                                            semantic_source=t.semantic_source, target=t.target, mirror=t.augment_mirror,
                                             process_index=jax.process_index(), process_count=processes)
                 for batch_index, batch in enumerate(batches, start=skip):
                     model_batch = place({k: batch[k] for k in keys})
