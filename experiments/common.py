@@ -75,12 +75,12 @@ class Setup:
         return self.base.data.name
 
 
-def parser(module: str, doc: str) -> argparse.ArgumentParser:
+def parser(module: str, doc: str, default_config: pathlib.Path = DEFAULT_CONFIG) -> argparse.ArgumentParser:
     """An argument parser whose usage line is ``python -m <module>`` and whose description is the
     script's docstring as plain text; with the ``--config`` and ``--set`` options every script takes."""
     parser = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.replace("``", ""),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="a config file (default: %(default)s)")
+    parser.add_argument("--config", default=str(default_config), help="a config file (default: %(default)s)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a config value, e.g. --set train.learning_rate=1e-3 --set data.num_train_scenes=100 "
                              "(repeatable)")
@@ -118,9 +118,10 @@ def start_processes(args) -> bool:
 is_primary = distributed.is_primary  # whether this process writes the files and prints (process 0)
 
 
-def experiment_parser(module: str, doc: str, train_steps: int | None = None) -> argparse.ArgumentParser:
+def experiment_parser(module: str, doc: str, train_steps: int | None = None,
+                      default_config: pathlib.Path = DEFAULT_CONFIG) -> argparse.ArgumentParser:
     """The options of the experiment scripts: --config, --set, --out, --train-steps, --train-seconds."""
-    p = parser(module, doc)
+    p = parser(module, doc, default_config)
     p.add_argument("--out", default=None, help="output folder (default: out/experiments/<config name>)")
     p.add_argument("--train-steps", type=int, default=train_steps,
                    help=f"training budget per model, optimiser steps (default: {train_steps or 'the config'})")

@@ -1,14 +1,16 @@
 """The whole pipeline on the simulated world in one command (the README's main job).
 
-    python -m experiments.demo [--config experiments/configs/quick.py] [--set FIELD=VALUE] [--train-steps 240] [--out DIR]
+    python -m experiments.demo [--config experiments/configs/demo.py] [--set FIELD=VALUE] [--train-steps 240] [--out DIR]
 
 simulate (the built-in traffic world, lidar) -> filter (the DOGM of every sweep) -> dataset
-(sequences of the config: 40 scenes at the quick size, built by 2 processes) -> train the
-forecaster and PredRNN v2, each for the same number of optimiser steps (``DEMO_STEPS``: the same
-models on every machine for a seed) -> evaluate them with persistence and the filter's own
-forward prediction on the test split (Table I's metrics, Fig. 6) -> Fig. 4-like panels ->
-``<out>/demo/report.md``, whose path is printed at the end. About 15 minutes on a 2-core CPU at
-the defaults. Bigger: ``--train-steps`` (per model), or ``--config experiments/configs/paper.py``
+(sequences of the config: at the default `experiments/configs/demo.py`, 136 scenes, 240
+training sequences, built by 2 processes) -> train the forecaster and PredRNN v2, each for the
+same number of optimiser steps (``DEMO_STEPS``: the same models on every machine for a seed) ->
+evaluate them with persistence and the filter's own forward prediction on the test split
+(Table I's metrics, Fig. 6) -> Fig. 4-like panels -> ``<out>/demo/report.md``, whose path is
+printed at the end. About 25 minutes on a 2-core CPU at the defaults (half of it the dataset);
+``--config experiments/configs/quick.py`` is the same on a fifth of the training data (about
+15 minutes, and there the forecaster overfits and loses to PredRNN v2). Bigger: ``--train-steps`` (per model), or ``--config experiments/configs/paper.py``
 (a GPU job); every step is resumable and reuses what is already built or trained under ``--out``.
 The study over seeds that decides the paper's claims is `experiments.study`.
 """
@@ -20,13 +22,29 @@ import os
 import pathlib
 import platform
 import time
+from collections import Counter
 
 import jax
 
+from dogm_jax.data.build import sequence_scene_types
+from dogm_jax.sim.traffic import SCENE_LAYOUTS, scene_layout
 from experiments import ablation, common, compare_ogm, figures
 
 DEMO_METHODS = ("persistence", "filter_forecast", "predrnn", "ours_all")
-DEMO_STEPS = 240  # optimiser steps per model (30 epochs of the quick config's 48 training sequences)
+DEMO_STEPS = 240  # optimiser steps per model (6 epochs of the demo config's 240 training sequences)
+DEMO_CONFIG = common.DEFAULT_CONFIG.parent / "demo.py"
+
+
+def layout_line(split) -> str:
+    """How the split's sequences divide between the scene layouts: the forecaster's soft-IoU
+    depends on it (it leads PredRNN v2 at intersections and roundabouts, where traffic is slow,
+    and trails it on highways; README, "The demo's size"), so a table is read with it."""
+    types = sequence_scene_types(split)
+    if types is None:
+        return f"The {split.split} split is recorded data (no scene layouts)."
+    counts = Counter(scene_layout(t) for t in types)
+    return (f"Scene layouts of the {split.split} split: " +
+            ", ".join(f"{counts[layout]} of {len(types)} sequences {layout}" for layout in SCENE_LAYOUTS) + ".")
 
 
 def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], timings: dict) -> pathlib.Path:
@@ -46,6 +64,7 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
         *[f"| {split} | {s['summary']['sequences']} | {s['summary']['vehicles_perceived']} | "
           f"{s['summary']['dynamic_share_of_perceived']:.2f} | {s['summary']['detector_iou']:.2f} / "
           f"{s['summary']['detector_precision']:.2f} |" for split, s in manifest["splits"].items()], "",
+        layout_line(common.report_split(setup)), "",
         "## Forecasts against OGM baselines", "",
         "Soft-IoU averaged over t+0.5 ... t+2.5 s; retention: the share of vehicles perceived in the input that "
         "have some predicted cell (p > 0.1) inside their box at 2.5 s, of those whose box is on the grid then; IoU@0.5: p >= 0.5. "
@@ -67,7 +86,7 @@ def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], ti
 
 
 def main(argv=None):
-    args = common.experiment_parser("experiments.demo", __doc__, train_steps=DEMO_STEPS).parse_args(argv)
+    args = common.experiment_parser("experiments.demo", __doc__, train_steps=DEMO_STEPS, default_config=DEMO_CONFIG).parse_args(argv)
     setup = common.setup_from_args(args)
     timings, start = {}, time.perf_counter()
     common.ensure_dataset(setup, workers=common.default_workers())

@@ -3,6 +3,7 @@ unit recomputed), Table I, Table II, Fig. 4 and Fig. 6 and the demo report are w
 provenance, and trained models are reused, not retrained."""
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -122,6 +123,7 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     report = demo.report(seed0, table1, paths, {"stage": 1.0})
     text = report.read_text()
     assert "Table I" in text and "fig6_dynamic_retention.png" in text and "fig4_seq0.png" in text
+    assert "Scene layouts of the" in text and "intersection / roundabout" in text  # the mix a table is read with
 
 
 def test_setup_reads_the_config_files_and_rejects_bad_budgets():
@@ -129,6 +131,13 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     assert setup.base.train.max_seconds == 120.0 and setup.name == "quick"
     assert setup.base.train.max_steps is None and setup.base.train.epochs == 60  # by steps: 60 epochs of 8
     assert common.load_setup("experiments/configs/medium.py").base.data.num_test_scenes == 40
+    # The demo's: the quick experiment on five times the training scenes, every learned method mirrored.
+    demo_setup = common.load_setup(str(demo.DEMO_CONFIG))
+    assert demo_setup.config_path == str(demo.DEMO_CONFIG)
+    assert demo_setup.base.data == dataclasses.replace(setup.base.data, name="demo", num_train_scenes=120)
+    assert demo_setup.base.train == dataclasses.replace(setup.base.train, augment_mirror=True, max_seconds=None)
+    assert demo_setup.base.model == setup.base.model and demo_setup.ogm_model("predrnn") == setup.ogm_model("predrnn")
+    assert common.experiment_parser("x", "", default_config=demo.DEMO_CONFIG).parse_args([]).config == str(demo.DEMO_CONFIG)
     assert common.variant(setup, "dogm").model.use_map is False
     assert common.variant(setup, "ours_all_large_latent").model.latent_dim == common.LARGE_LATENT_FACTOR * setup.base.model.latent_dim
     warmup = common.variant(setup, "ours_all_kl_warmup")

@@ -5,7 +5,7 @@
 
 tiny: 4 short scenes (train 2, val 1, test 1), a 0.5 m filter grid, a 32 x 32 network grid, a tiny model, a few steps;
 seconds; its dataset and runs go to ``<root>/tiny/``. small: the quick config's dataset (shared
-with `experiments.demo` at ``out/datasets/quick``: built once, about 3 minutes) and model, 160
+with the quick-config experiments at ``out/datasets/quick``: built once, about 3 minutes) and model, 160
 training steps (about 3 minutes); large: the same with the quick config's 480 steps. Their
 runs go to ``<root>/<size>/``.
 """
