@@ -21,6 +21,7 @@ from conftest import TINY
 from flax import nnx
 
 from dogm_jax.config import ExperimentConfig, TrainConfig
+from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.models import layers, losses
 from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
 from dogm_jax.train import step as steps
@@ -254,6 +255,25 @@ def straight_run(tiny_dataset, tmp_path_factory):
 def four_step_run(tiny_dataset, tmp_path_factory):
     """A run stopped at its budget of 4 steps (copy it before changing it)."""
     return trained_run(tiny_dataset, tmp_path_factory, 4)
+
+
+class _BatchesCalled(Exception):
+    pass
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_the_loop_hands_the_mirror_augmentation_to_the_training_batches(tiny_dataset, tmp_path, monkeypatch, mirror):
+    root, _ = tiny_dataset
+    seen = []
+
+    def batches(self, *args, **kwargs):  # stops the run at its first training batch
+        seen.append((self.split, kwargs.get("mirror", False)))
+        raise _BatchesCalled
+
+    monkeypatch.setattr(SequenceDataset, "batches", batches)
+    with pytest.raises(_BatchesCalled):
+        train(experiment(root, augment_mirror=mirror), tmp_path / "run", log=lambda line: None)
+    assert seen == [("train", mirror)]
 
 
 def test_stop_restore_continue_equals_training_straight(tiny_dataset, straight_run, tmp_path):
