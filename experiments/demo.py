@@ -10,9 +10,9 @@ evaluate them with persistence and the filter's own forward prediction on the te
 (Table I's metrics, Fig. 6) -> Fig. 4-like panels -> ``<out>/demo/report.md``, whose path is
 printed at the end. About 25 minutes on a 2-core CPU at the defaults (half of it the dataset);
 ``--config experiments/configs/quick.py`` is the same on a fifth of the training data (about
-15 minutes, and there the forecaster overfits and loses to PredRNN v2). Bigger: ``--train-steps`` (per model), or ``--config experiments/configs/paper.py``
-(a GPU job); every step is resumable and reuses what is already built or trained under ``--out``.
-The study over seeds that decides the paper's claims is `experiments.study`.
+15 minutes, and there the forecaster overfits and loses to PredRNN v2). Bigger:
+``--train-steps`` (per model), or ``--config experiments/configs/paper.py`` (a GPU job); every
+step is resumable and reuses what is already built or trained under ``--out``. The study over seeds that decides the paper's claims is `experiments.study`.
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ import os
 import pathlib
 import platform
 import time
-from collections import Counter
 
 import jax
+import numpy as np
 
-from dogm_jax.data.build import sequence_scene_types
-from dogm_jax.sim.traffic import SCENE_LAYOUTS, scene_layout
+from dogm_jax.data.build import sequence_scene_layouts
+from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from experiments import ablation, common, compare_ogm, figures
 
 DEMO_METHODS = ("persistence", "filter_forecast", "predrnn", "ours_all")
@@ -39,12 +39,11 @@ def layout_line(split) -> str:
     """How the split's sequences divide between the scene layouts: the forecaster's soft-IoU
     depends on it (it leads PredRNN v2 at intersections and roundabouts, where traffic is slow,
     and trails it on highways; README, "The demo's size"), so a table is read with it."""
-    types = sequence_scene_types(split)
-    if types is None:
+    layouts = sequence_scene_layouts(split)
+    if layouts is None:
         return f"The {split.split} split is recorded data (no scene layouts)."
-    counts = Counter(scene_layout(t) for t in types)
     return (f"Scene layouts of the {split.split} split: " +
-            ", ".join(f"{counts[layout]} of {len(types)} sequences {layout}" for layout in SCENE_LAYOUTS) + ".")
+            ", ".join(f"{int(np.sum(layouts == layout))} of {len(layouts)} sequences {layout}" for layout in SCENE_LAYOUTS) + ".")
 
 
 def report(setup: common.Setup, table: str, figure_paths: list[pathlib.Path], timings: dict) -> pathlib.Path:

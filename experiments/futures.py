@@ -38,12 +38,12 @@ import json
 import jax
 import numpy as np
 
-from dogm_jax.data.build import sequence_scene_types
+from dogm_jax.data.build import sequence_scene_layouts
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.errors import ConfigError
 from dogm_jax.eval import metrics, samples
 from dogm_jax.models.losses import unweight_probability
-from dogm_jax.sim.traffic import SCENE_LAYOUTS, scene_layout
+from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from dogm_jax.train.predict import sampled_predictor, trained_predictor
 from experiments import common, compare_ogm, plots, study
 
@@ -257,8 +257,7 @@ def run(setup: common.Setup, num_samples: int = 10, baselines=BASELINES, variant
     common.ensure_dataset(setup, log)
     split = common.report_split(setup)
     where = f"{setup.name} config, {len(split)} {split.split} sequences"
-    types = sequence_scene_types(split)  # a property of the split: found once for every variant
-    layouts = None if types is None else np.asarray([scene_layout(t) for t in types])
+    layouts = sequence_scene_layouts(split)  # a property of the split: found once for every variant
     diversity_md, calibration, rows_of, headlines, drawn = [], [], {}, {}, []
     for variant in variants:
         result = forecaster_scores(setup, variant, split, num_samples, seed, log)

@@ -15,11 +15,13 @@ from __future__ import annotations
 import argparse
 import pathlib
 
-from dogm_jax.data.build import sequence_scene_types
+import numpy as np
+
+from dogm_jax.data.build import sequence_scene_layouts
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.errors import ConfigError
 from dogm_jax.eval.traffic_stats import dataset_step_s, markdown_table, traffic_statistics
-from dogm_jax.sim.traffic import SCENE_LAYOUTS, scene_layout
+from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from experiments import common
 
 
@@ -35,11 +37,11 @@ def summaries(datasets: list[str], split: str, by_layout: bool = False) -> dict[
         if not by_layout:
             found[name] = traffic_statistics(dataset, step_s).summary()
             continue
-        types = sequence_scene_types(dataset)
-        if types is None:
+        layouts = sequence_scene_layouts(dataset)
+        if layouts is None:
             raise ConfigError(f"--by-layout: {folder} is a recorded dataset (no scene types); leave it out or drop --by-layout")
         for layout in SCENE_LAYOUTS:
-            indices = [i for i, t in enumerate(types) if scene_layout(t) == layout]
+            indices = [int(i) for i in np.flatnonzero(layouts == layout)]
             if indices:
                 found[f"{name}: {layout}"] = traffic_statistics(dataset, step_s, indices).summary()
     return found

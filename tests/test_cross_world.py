@@ -10,7 +10,7 @@ from conftest import TINY
 from test_train import TINY_MODEL
 
 from dogm_jax.config import ExperimentConfig, TrainConfig
-from dogm_jax.data.build import build_dataset, make_source, sequence_scene_types
+from dogm_jax.data.build import build_dataset, make_source, sequence_scene_layouts, sequence_scene_types
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.eval.traffic_stats import (
     MANEUVERS,
@@ -124,6 +124,7 @@ def test_a_dataset_builds_on_the_sumo_world_with_its_traffic_fields(sumo_tiny_da
     assert types == [draw_recipe(config.sim, source.scene_seed(train.window(i)[0])).traffic.scene_type for i in range(len(train))]
     assert set(types) <= {"sumo-grid", "sumo-freeway"}
     assert {scene_layout("sumo-grid"), scene_layout("sumo-freeway")} == set(SCENE_LAYOUTS)
+    assert list(sequence_scene_layouts(train)) == [scene_layout(t) for t in types]
     with pytest.raises(ValueError, match="unknown scene type"):
         scene_layout("sumo-motorway")
     # Statistics of a subset are those of its sequences alone.

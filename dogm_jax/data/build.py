@@ -464,6 +464,15 @@ def sequence_scene_types(dataset) -> list[str] | None:
     return [types[name] for name in names]
 
 
+def sequence_scene_layouts(dataset) -> np.ndarray | None:
+    """``(N,)`` str: the `dogm_jax.sim.traffic.SCENE_LAYOUTS` entry of every sequence of a split
+    (`sequence_scene_types` grouped by `dogm_jax.sim.traffic.scene_layout`); None for recorded data."""
+    from dogm_jax.sim.traffic import scene_layout
+
+    types = sequence_scene_types(dataset)
+    return None if types is None else np.asarray([scene_layout(t) for t in types])
+
+
 def split_scenes(config: BuildConfig, source: SceneSource) -> dict[str, list[str]]:
     """Train / val [/ test] scene names (splits are by scene, never by window)."""
     names = list(source.scene_names())
