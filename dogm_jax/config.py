@@ -47,8 +47,8 @@ class TrainConfig:
       constant weight; `dogm_jax.models.losses.LossConfig.at_step`). Validation losses use the
       full weight.
     augment_mirror: mirror each training sequence left-right with probability 1/2 per epoch
-      (`dogm_jax.data.loader.mirror_sample`; not in the paper, which trains on 6 times our quick
-      data): twice the scenes a small dataset shows. Validation and test are never mirrored.
+      (`dogm_jax.data.loader.mirror_sample`; not in the paper, whose 3,499 training sequences
+      are some 70 times our quick data's 48): twice the scenes a small dataset shows. Validation and test are never mirrored.
     """
 
     batch_size: int = 6

@@ -1,8 +1,8 @@
 """The demo's experiment (`experiments.demo`): the quick config with five times its training data.
 
 Data: the quick config's world, grids and 8 s scenes, but 120 training scenes (240 sequences)
-instead of 24, the same 8 val / 8 test scenes after them (16 + 16 sequences); builds in about
-10 minutes on a 2-core CPU with 2 processes. Training: the quick model and step budget, every
+instead of 24, the same 8 val / 8 test scenes after them (16 + 16 sequences); built in 18 minutes
+on a 2-core CPU with 2 processes and an experiment beside it (about 10 expected alone). Training: the quick model and step budget, every
 learned method with the mirror augmentation (`TrainConfig.augment_mirror`).
 
 Why not the quick data: with 48 training sequences the forecaster overfits within ~130 steps
