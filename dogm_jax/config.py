@@ -39,8 +39,12 @@ class TrainConfig:
     """Optimisation and bookkeeping (paper: Adam 2e-4, batch 6, 85 epochs, lambda_b 1, lambda_k 0.005,
     BCE positive weight 5).
 
-    max_steps / max_seconds: stop (with a checkpoint) after this many steps in total / seconds in
-    this run, whichever comes first; None = no limit.
+    The budget: ``epochs`` passes over the training split, ``max_steps`` optimiser steps in total
+    and ``max_seconds`` seconds in this run (a safety cap), whichever comes first; None = no limit.
+    ``epochs=None`` means as many epochs as ``max_steps`` needs (then required): the budget is the
+    steps alone, whatever the split's size (``--train-steps`` sets this). Set both and
+    ``epochs * steps_per_epoch`` must reach ``max_steps``; training refuses a step budget its
+    epochs would silently cut short.
     kl_free_bits: the forecaster's KL free bits, nats per latent dimension (0: the paper's loss;
       `dogm_jax.models.losses.forecast_loss`).
     kl_warmup_steps: KL annealing, lambda_kl ramped from 0 over this many steps (0: the paper's
@@ -52,7 +56,7 @@ class TrainConfig:
     """
 
     batch_size: int = 6
-    epochs: int = 85
+    epochs: int | None = 85
     learning_rate: float = 2e-4
     schedule: str = "constant"
     warmup_steps: int = 0
@@ -76,7 +80,7 @@ class TrainConfig:
     def __post_init__(self):
         positive = number(0, lo_open=True)
         check_fields(self, {
-            "batch_size": integer(1), "epochs": integer(1), "learning_rate": positive, "schedule": one_of(*SCHEDULES),
+            "batch_size": integer(1), "epochs": optional(integer(1)), "learning_rate": positive, "schedule": one_of(*SCHEDULES),
             "warmup_steps": integer(0), "grad_clip": optional(positive), "weight_decay": number(0), "pos_weight": positive,
             "lambda_bce": number(0), "lambda_kl": number(0), "kl_free_bits": number(0), "kl_warmup_steps": integer(0),
             "augment_mirror": flag(),
@@ -84,6 +88,9 @@ class TrainConfig:
             "target": one_of(*TARGETS), "seed": integer(0), "log_every_steps": integer(1),
             "checkpoint_every_steps": integer(1), "keep_checkpoints": integer(1), "max_steps": optional(integer(1)),
             "max_seconds": optional(positive)})
+        if self.epochs is None and self.max_steps is None:
+            raise ConfigError("TrainConfig.epochs is none (as many epochs as max_steps needs) but max_steps is none "
+                              "too: set train.epochs or train.max_steps")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,14 +131,15 @@ def _registered(model) -> bool:
     return True
 
 
-_BOOKKEEPING = ("max_steps", "max_seconds", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints")
+_BOOKKEEPING = ("epochs", "max_steps", "max_seconds", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints")
 
 
 def resume_key(config_json: dict) -> dict:
-    """An `ExperimentConfig.to_json` without the run budget and bookkeeping (max_steps,
-    max_seconds, logging and checkpoint cadence) and without ``dataset_dir`` (where the data
-    lives is not what it is: a shared checkpoint restores on a machine with another path): what a
-    resumed or restored run must share."""
+    """An `ExperimentConfig.to_json` without the run budget and bookkeeping (epochs, max_steps,
+    max_seconds, logging and checkpoint cadence: a finished run may train on to a larger budget)
+    and without ``dataset_dir`` (where the data lives is not what it is: a shared checkpoint
+    restores on a machine with another path): what a resumed or restored run must share. (A
+    schedule that decays over the budget is guarded in `dogm_jax.train.loop.train`.)"""
     # The data part goes through `config_from_json`, so a checkpoint written before a BuildConfig
     # field was added still matches (the field takes its default).
     data = json.loads(config_from_json(config_json["data"]).to_json())

@@ -9,3 +9,8 @@ class DogmError(ValueError):
 
 class ConfigError(DogmError):
     """A config file, a config value or a ``--set`` override is invalid."""
+
+
+class TrainingStopped(DogmError):
+    """Training was stopped by a signal (SIGINT / SIGTERM) with its checkpoint kept: not a model
+    to evaluate. Rerunning the same command resumes it."""

@@ -31,7 +31,7 @@ import jax
 from dogm_jax.config import ExperimentConfig, apply_overrides, experiment_of, load_config_file, resume_key, write_config_json
 from dogm_jax.data.build import build_dataset
 from dogm_jax.data.loader import SequenceDataset
-from dogm_jax.errors import ConfigError, DogmError
+from dogm_jax.errors import ConfigError, DogmError, TrainingStopped
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.models.ogm import KINDS as OGM_KINDS
 from dogm_jax.models.ogm import OGMConfig
@@ -162,7 +162,8 @@ def setup_from_args(args) -> "Setup":
 def load_setup(config_path: str, out: str | None = None, train_seconds: float | None = None,
                train_steps: int | None = None, overrides=()) -> Setup:
     """Read a config file and apply ``overrides`` (``--set``); ``train_steps`` replaces every model's
-    training budget (the same optimiser steps for every model whatever the machine's load),
+    training budget (the same optimiser steps for every model whatever the machine's load, over as
+    many epochs as they need),
     ``train_seconds`` sets a safety cap on each model's training time (reported when it fires)."""
     module = load_config_file(config_path)
     if not hasattr(module, "ogm_model"):
@@ -175,15 +176,20 @@ def load_setup(config_path: str, out: str | None = None, train_seconds: float | 
     if train_steps is not None:
         if train_steps < 1:
             raise ConfigError(f"--train-steps must be >= 1, got {train_steps}")
-        base = apply_overrides(base, [f"train.max_steps={int(train_steps)}"])
+        # The steps are the budget: as many epochs as they need (the config's epochs would cut them short).
+        base = apply_overrides(base, [f"train.max_steps={int(train_steps)}", "train.epochs=none"])
     return Setup(str(config_path), base, module.ogm_model, pathlib.Path(out or f"out/experiments/{base.data.name}"))
 
 
 def run_cli(main, argv=None):
     """Run a script's ``main``; the project's own errors (config, dataset, nuScenes: `DogmError`)
-    are printed as one line and exit with status 2 instead of a traceback."""
+    are printed as one line and exit with status 2 instead of a traceback; a training stopped by a
+    signal (`TrainingStopped`) says how to resume and exits with 130."""
     try:
         return main(argv)
+    except TrainingStopped as stop:
+        print(f"stopped: {stop}", file=sys.stderr)
+        raise SystemExit(130) from None
     except DogmError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -285,12 +291,23 @@ class Trained:
         return f"{self.workdir}/checkpoints (step {self.step} of {self.trained_steps} trained{cap})"
 
 
+def finished_budget(done: dict, t) -> bool:
+    """Whether a model's ``trained.json`` marks the budget of ``t`` as trained: the same step budget,
+    reached (or cut by the time cap, which is reported). A run a signal stopped, or one whose
+    epochs ran out short of its steps (a config of before `TrainConfig.epochs` could be None),
+    is not: it is trained on from its checkpoint."""
+    if done["status"].startswith("stopped by") or done.get("max_steps") != t.max_steps:
+        return False
+    return t.max_steps is None or done["step"] >= t.max_steps or done["status"] == "time cap reached"
+
+
 def train_or_restore(setup: Setup, name: str, log=print, which: str = "best") -> Trained:
     """Train variant ``name`` once (resumable), then restore its ``best`` (lowest validation loss)
     or ``latest`` checkpoint.
 
     A model trained to fewer steps than asked is trained on to the new budget (from its latest
-    checkpoint); one trained to more is refused (its checkpoints are past the budget).
+    checkpoint); one trained to more is refused (its checkpoints are past the budget). Raises
+    `TrainingStopped` where a signal stops the training (nothing is marked trained).
     """
     config = variant(setup, name)
     t = config.train
@@ -303,12 +320,16 @@ def train_or_restore(setup: Setup, name: str, log=print, which: str = "best") ->
         if t.max_steps is None or (done.get("max_steps") is not None and done["max_steps"] > t.max_steps):
             raise ConfigError(f"{workdir} holds {name} trained to {done.get('max_steps') or 'all its epochs'} steps, more "
                               f"than the budget of {t.max_steps or 'the epochs'}; delete it or use another --out")
+    if done is not None and not finished_budget(done, t):
         done = None  # trained on below, from its latest checkpoint
     # Several processes train together or not at all: process 0's files decide for every process.
     if distributed.agree_with_primary(done is None):
-        log(f"training {name} (budget: {t.epochs} epochs, {t.max_steps} steps, cap {t.max_seconds} s) in {workdir} ...")
+        log(f"training {name} (budget: {t.epochs or 'as many'} epochs, {t.max_steps} steps, cap {t.max_seconds} s) in {workdir} ...")
         start = time.perf_counter()
         result = train(config, workdir, log=lambda line: log(f"  [{name}] {line}"))
+        if result["status"].startswith("stopped by"):  # not a trained model: no marker, nothing evaluated
+            raise TrainingStopped(f"{name} {result['status']} at step {result['step']} (its checkpoint is kept in "
+                                  f"{workdir}): rerun the same command to resume")
         done = {"resume_key": config.resume_key(), "status": result["status"], "step": result["step"],
                 "max_steps": t.max_steps, "max_seconds": t.max_seconds, "seconds": time.perf_counter() - start}
         if is_primary():

@@ -59,7 +59,7 @@ def main(argv=None):
         graphdef, state, _ = restore_trained(config, args.workdir, "best")
         weights = f"trained ({args.workdir}, step {int(state.step)})"
     else:
-        graphdef, state = steps.create_state(config.model, make_tx(config.train, steps_per_epoch=1), config.train.seed)
+        graphdef, state = steps.create_state(config.model, make_tx(config.train), config.train.seed)
         weights = "untrained (initial weights: the forecast is not meaningful, the latency is)"
 
     sim = SimSource(1, seed=args.seed, config=dataclasses.replace(

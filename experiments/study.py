@@ -123,15 +123,18 @@ def load_counts(path: pathlib.Path, key: str, sequences: int) -> tuple | None:
 
 def unit_key(setup: common.Setup, method: str, test: SequenceDataset) -> str | None:
     """What an evaluation unit's numbers depend on: the unit format, the method, the test shards'
-    checksums and, for a learned method, its config and trained steps (None: not trained yet)."""
+    checksums and, for a learned method, its config and trained steps (None: not trained to its
+    budget yet, `common.finished_budget`)."""
     dataset_key = test.manifest["splits"]["test"]["shards"]
     if method in NOT_LEARNED:
         return _digest([UNIT_FORMAT, method, dataset_key])
     marker = setup.out / "models" / method / "trained.json"
     if not marker.is_file():
         return None
-    steps = json.loads(marker.read_text())["step"]
-    return _digest([UNIT_FORMAT, method, common.variant(setup, method).resume_key(), steps, dataset_key])
+    done, config = json.loads(marker.read_text()), common.variant(setup, method)
+    if not common.finished_budget(done, config.train):
+        return None
+    return _digest([UNIT_FORMAT, method, config.resume_key(), done["step"], dataset_key])
 
 
 def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDataset, out: pathlib.Path,

@@ -40,7 +40,8 @@ def test_overrides_reach_nested_fields_with_the_fields_types():
     ("data.sim=3", "sim is a group of settings \\(SimConfig\\); set one of its fields"),
     ("train.learning_rate", "expected FIELD=VALUE"),
     ("data.network_size=128", "model.grid_size 64 differs from the dataset's network_size 128"),
-    ("train.epochs=none", "does not take None"),
+    ("train.batch_size=none", "does not take None"),
+    ("train.epochs=none", "epochs is none .as many epochs as max_steps needs. but max_steps is none too"),
 ])
 def test_bad_overrides_name_the_field_and_the_problem(override, message):
     with pytest.raises(ConfigError, match=message):

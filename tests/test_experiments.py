@@ -5,6 +5,8 @@ provenance, and trained models are reused, not retrained."""
 import csv
 import dataclasses
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from conftest import TINY
 from test_train import TINY_MODEL
 
 from dogm_jax.config import ExperimentConfig, TrainConfig
-from dogm_jax.errors import ConfigError
+from dogm_jax.errors import ConfigError, TrainingStopped
 from dogm_jax.models.ogm import OGMConfig
 from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from experiments import ablation, common, compare_ogm, demo, figures, futures, postprocess_figure, study
@@ -146,6 +148,10 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     assert common.variant(setup, "ours_detector_all").train.semantic_source == "detector"
     by_steps = common.load_setup("experiments/configs/quick.py", train_steps=50, train_seconds=300)
     assert by_steps.base.train.max_steps == 50 and by_steps.base.train.max_seconds == 300.0  # steps, and a cap
+    # The steps are the budget, over as many epochs as they need: the medium config's 3 epochs
+    # of 80 steps once cut --train-steps 480 to 240 steps without a word.
+    assert by_steps.base.train.epochs is None
+    assert common.load_setup("experiments/configs/medium.py", train_steps=480).base.train.epochs is None
     with pytest.raises(ConfigError, match="train-steps"):
         common.load_setup("experiments/configs/quick.py", train_steps=0)
     with pytest.raises(ConfigError, match="train-seconds"):
@@ -154,3 +160,36 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
         common.load_setup("experiments/configs/missing.py")
     with pytest.raises(ValueError, match="unknown variant"):
         common.variant(setup, "transformer")
+
+
+def test_a_training_stopped_by_a_signal_is_not_a_trained_model(tiny_setup):
+    train_config = dataclasses.replace(tiny_setup.base.train, epochs=None, max_steps=3)
+    setup = dataclasses.replace(tiny_setup, base=dataclasses.replace(tiny_setup.base, train=train_config))
+
+    def log(line):
+        if " step 1 loss" in line:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    # A study stopped with SIGTERM once marked the model trained at the step it stopped and
+    # evaluated it; now the command stops, and the rerun trains the model on to its budget.
+    with pytest.raises(TrainingStopped, match="dogm stopped by SIGTERM at step 1 .*rerun the same command to resume"):
+        common.train_or_restore(setup, "dogm", log=log)
+    assert not (setup.out / "models" / "dogm" / "trained.json").exists()
+    lines = []
+    trained = common.train_or_restore(setup, "dogm", log=lines.append)
+    assert trained.trained_steps == 3 and trained.status == "step budget reached"
+    assert any("resumed from step 1" in line for line in lines)
+    assert common.train_or_restore(setup, "dogm", log=lines.append).trained_steps == 3  # marked: restored
+    assert sum("training dogm" in line for line in lines) == 1
+
+
+@pytest.mark.parametrize("status, step, finished", [
+    ("step budget reached", 3, True),
+    ("time cap reached", 2, True),  # cut by the cap (reported), not trained on at every rerun
+    ("stopped by SIGTERM", 1, False),  # a marker an earlier version wrote: trained on
+    ("finished", 2, False),  # its epochs ran out short of the steps (before epochs could be None): trained on
+])
+def test_a_trained_marker_counts_only_for_its_budget_reached(status, step, finished):
+    t = TrainConfig(epochs=None, max_steps=3)
+    assert common.finished_budget({"status": status, "step": step, "max_steps": 3}, t) is finished
+    assert common.finished_budget({"status": "step budget reached", "step": 2, "max_steps": 2}, t) is False  # a smaller budget

@@ -37,7 +37,7 @@ def stream():
 
 @pytest.fixture(scope="module")
 def model():
-    return steps.create_state(CONFIG.model, make_tx(CONFIG.train, steps_per_epoch=1), seed=3)
+    return steps.create_state(CONFIG.model, make_tx(CONFIG.train), seed=3)
 
 
 def test_online_step_is_the_filter_the_dataset_frame_and_the_model(stream, model):

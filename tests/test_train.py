@@ -22,6 +22,7 @@ from flax import nnx
 
 from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.errors import ConfigError
 from dogm_jax.models import layers, losses
 from dogm_jax.models.forecaster import Forecaster, ForecasterConfig
 from dogm_jax.train import step as steps
@@ -215,8 +216,8 @@ def test_pmap_sharded_jit_and_single_device_give_the_same_parameters():
 
 
 def experiment(dataset_root, **train_changes):
-    train_config = TrainConfig(batch_size=2, epochs=8, learning_rate=1e-3, log_every_steps=1, checkpoint_every_steps=100,
-                               **train_changes)
+    train_config = TrainConfig(**{"batch_size": 2, "epochs": 8, "learning_rate": 1e-3, "log_every_steps": 1,
+                                  "checkpoint_every_steps": 100, **train_changes})
     return ExperimentConfig(data=TINY, model=TINY_MODEL, train=train_config, dataset_dir=str(dataset_root))
 
 
@@ -287,6 +288,25 @@ def test_stop_restore_continue_equals_training_straight(tiny_dataset, straight_r
     assert int(a.step) == int(b.step) == 6 and record_a["epoch"] == record_b["epoch"]
     assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     assert logged_losses(straight_run) == logged_losses(part)
+
+
+def test_a_step_budget_takes_the_epochs_it_needs_and_is_never_cut_short(tiny_dataset, four_step_run, tmp_path):
+    root, _ = tiny_dataset  # 1 step per epoch
+    with pytest.raises(ConfigError, match="train.epochs 2 of 1 steps end the run at step 2: set train.epochs=none"):
+        train(experiment(root, epochs=2, max_steps=4), tmp_path / "cut", log=lambda line: None)
+    result = train(experiment(root, epochs=None, max_steps=4), tmp_path / "run", log=lambda line: None)
+    assert (result["step"], result["epoch"], result["status"]) == (4, 4, "step budget reached")
+    # epochs=None changes where the run may end, nothing else: the run with 8 epochs and 4 steps.
+    a, _ = final_params(four_step_run, experiment(root, max_steps=4))
+    b, _ = final_params(tmp_path / "run", experiment(root, max_steps=4))
+    assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_a_decaying_schedule_is_not_trained_on_to_another_budget(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    train(experiment(root, epochs=None, max_steps=2, schedule="cosine"), tmp_path / "run", log=lambda line: None)
+    with pytest.raises(ConfigError, match="cosine schedule over 2 steps, this budget spans 3"):
+        train(experiment(root, epochs=None, max_steps=3, schedule="cosine"), tmp_path / "run", log=lambda line: None)
 
 
 def test_sigint_saves_a_checkpoint_and_stops(tiny_dataset, tmp_path):

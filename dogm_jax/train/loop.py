@@ -86,10 +86,30 @@ def _loss_config(t: TrainConfig) -> LossConfig:
                       kl_warmup_steps=t.kl_warmup_steps)
 
 
-def make_tx(t: TrainConfig, steps_per_epoch: int):
-    """The optimizer of a training config."""
+def epoch_budget(t: TrainConfig, steps_per_epoch: int) -> int:
+    """How many epochs a run of ``t`` lasts at most: ``t.epochs``, or where that is None as many as
+    ``t.max_steps`` needs. Raises `ConfigError` where ``t.epochs`` would end the run before
+    ``t.max_steps``: a step budget is what the run is asked to train, never silently cut."""
+    if t.epochs is None:
+        return -(-t.max_steps // steps_per_epoch)
+    if t.max_steps is not None and t.epochs * steps_per_epoch < t.max_steps:
+        raise ConfigError(f"train.max_steps is {t.max_steps} but train.epochs {t.epochs} of {steps_per_epoch} steps end the run "
+                          f"at step {t.epochs * steps_per_epoch}: set train.epochs=none (as many epochs as the steps "
+                          f"need; --train-steps does this) or train.epochs >= {-(-t.max_steps // steps_per_epoch)}")
+    return t.epochs
+
+
+def schedule_steps(t: TrainConfig, steps_per_epoch: int) -> int:
+    """The length of the run in optimiser steps: the span of a decaying learning-rate schedule."""
+    total = epoch_budget(t, steps_per_epoch) * steps_per_epoch
+    return total if t.max_steps is None else min(total, t.max_steps)
+
+
+def make_tx(t: TrainConfig, total_steps: int = 1):
+    """The optimizer of a training config; ``total_steps`` (`schedule_steps`) is the span of a
+    decaying schedule (the optimizer state's structure does not depend on it: a restore needs none)."""
     return steps.make_optimizer(t.learning_rate, grad_clip=t.grad_clip, weight_decay=t.weight_decay, schedule=t.schedule,
-                                total_steps=t.epochs * steps_per_epoch, warmup_steps=t.warmup_steps)
+                                total_steps=total_steps, warmup_steps=t.warmup_steps)
 
 
 def restore_trained(config: ExperimentConfig, workdir, which: str = "best"):
@@ -99,7 +119,7 @@ def restore_trained(config: ExperimentConfig, workdir, which: str = "best"):
     dataset: the optimizer state's structure does not depend on the schedule's length (the
     record keeps ``steps_per_epoch`` for a run that continues training)."""
     t = config.train
-    graphdef, state = steps.create_state(config.model, make_tx(t, steps_per_epoch=1), t.seed)
+    graphdef, state = steps.create_state(config.model, make_tx(t), t.seed)
     checkpointer = Checkpointer(workdir)
     try:
         state, record = checkpointer.restore(_abstract(state), which)
@@ -178,7 +198,8 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     if t.batch_size % devices:
         raise ConfigError(f"batch_size {t.batch_size} must be divisible by the {devices} devices"
                           + (f" of the {processes} processes" if processes > 1 else ""))
-    tx = make_tx(t, steps_per_epoch)
+    epochs, total_steps = epoch_budget(t, steps_per_epoch), schedule_steps(t, steps_per_epoch)
+    tx = make_tx(t, total_steps)
     graphdef, state = steps.create_state(config.model, tx, t.seed)
     mesh = steps.data_mesh() if devices > 1 else None
     checkpointer = Checkpointer(workdir, keep_latest=t.keep_checkpoints, log=log)
@@ -187,6 +208,12 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
         state, saved = checkpointer.restore(_abstract(state, mesh))
         if resume_key(saved["config"]) != config.resume_key():
             raise ConfigError(f"{workdir} holds checkpoints of another config; use a new work directory")
+        # A decaying schedule spans the budget: training on to another budget would splice two
+        # schedules (not the run a fresh start with this budget gives).
+        saved_span = saved.get("schedule_steps", (saved["config"]["train"].get("epochs") or 0) * saved.get("steps_per_epoch", 0))
+        if t.schedule != "constant" and saved_span != total_steps:
+            raise ConfigError(f"{workdir} was trained with a {t.schedule} schedule over {saved_span} steps, this budget "
+                              f"spans {total_steps}: train it in a new work directory (or keep its budget)")
         record = saved
         log(f"resumed from step {int(state.step)} (epoch {record['epoch']}, batch {record['batch']})")
 
@@ -217,7 +244,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
     def save(epoch, batch, metrics=None):
         check_finite(epoch)  # never checkpoint a state that a non-finite loss has touched
         checkpointer.save(state, {"config": config.to_json(), "epoch": epoch, "batch": batch,
-                                  "steps_per_epoch": steps_per_epoch}, metrics)
+                                  "steps_per_epoch": steps_per_epoch, "schedule_steps": total_steps}, metrics)
 
     if t.max_steps is not None and step >= t.max_steps:  # resumed at (or past) its budget: nothing to train
         checkpointer.close()
@@ -226,7 +253,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
         return {"status": "step budget reached", "step": step, "epoch": record["epoch"], "val": None}
     try:
         with _StopSignal() as stop:
-            for epoch in range(record["epoch"], t.epochs):
+            for epoch in range(record["epoch"], epochs):
                 skip = record["batch"] if epoch == record["epoch"] else 0
                 window_start, window_samples = time.perf_counter(), 0
                 batches = train_set.batches(t.batch_size // processes, seed=t.seed, epoch=epoch, skip=skip,
@@ -245,7 +272,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                         if primary:
                             metrics_log.write({"step": step, "epoch": epoch, **metrics, "samples_per_s": rate})
                         parts = " ".join(f"{k} {v:.4f}" for k, v in metrics.items() if k not in ("loss", "grad_norm"))
-                        log(f"epoch {epoch + 1}/{t.epochs} step {step} loss {metrics['loss']:.4f} ({parts}) {rate:.1f} samples/s")
+                        log(f"epoch {epoch + 1}/{epochs} step {step} loss {metrics['loss']:.4f} ({parts}) {rate:.1f} samples/s")
                         window_start, window_samples = time.perf_counter(), 0
                     steps_done = t.max_steps is not None and step >= t.max_steps
                     # The time limit is a safety cap: its firing is reported (a run cut by it is
@@ -276,7 +303,7 @@ def train(config: ExperimentConfig, workdir, log=print) -> dict:
                 if status == "step budget reached":
                     log(f"{status}: checkpoint at step {step}")
                     return {"status": status, "step": step, "epoch": epoch + 1, "val": val}
-        return {"status": status, "step": step, "epoch": t.epochs, "val": val}
+        return {"status": status, "step": step, "epoch": epochs, "val": val}
     finally:
         checkpointer.close()
         if metrics_log is not None:
