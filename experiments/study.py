@@ -32,10 +32,12 @@ import time
 
 import numpy as np
 
+from dogm_jax.data.build import sequence_scene_layouts
 from dogm_jax.data.loader import DatasetError, SequenceDataset
 from dogm_jax.errors import ConfigError
 from dogm_jax.eval import evaluate as evaluation
 from dogm_jax.eval import metrics
+from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from dogm_jax.train.predict import trained_predictor
 from experiments import ablation, common, compare_ogm, plots
 
@@ -54,6 +56,8 @@ STRICT_KEY = "retention_dynamic_at_2.5s_strict"  # its metric
 TABLE_I_METRICS = [("soft_iou_mean", "soft-IoU"), ("retention_dynamic_at_2.5s", "dynamic retained @2.5 s"),
                    (STRICT_KEY, "dynamic retained @2.5 s, p > 0.5 (diagnostic)"),
                    ("retention_static_at_2.5s", "static retained @2.5 s"), ("iou_mean", "IoU@0.5"), ("pr_auc_mean", "PR-AUC")]
+LAYOUT_METRICS = [("soft_iou_mean", "soft-IoU"), ("retention_dynamic_at_2.5s", "dynamic retained @2.5 s"),
+                  (STRICT_KEY, "dynamic retained @2.5 s, p > 0.5 (diagnostic)")]
 TABLE_II_METRICS = [("iou_mean", "IoU@0.5"), ("pr_auc_mean", "PR-AUC"), ("soft_iou_mean", "soft-IoU")]
 
 
@@ -244,6 +248,61 @@ def table_lines(units: dict, table: str, methods, metric_columns, seeds) -> list
     return lines
 
 
+def _sequences(counts: tuple, keep: np.ndarray) -> tuple:
+    """A unit's per-sequence counts restricted to the sequences ``keep`` ``(N,)`` bool marks."""
+    return tuple(type(part)(*(np.asarray(leaf)[keep] for leaf in part)) for part in counts)
+
+
+def layout_lines(units: dict, test: SequenceDataset, seeds) -> list[str]:
+    """Table I and claim 1 on the test sequences of each scene layout (simulated data; none for
+    recorded data): the forecaster's lead over PredRNN v2 depends on where the traffic is (slow
+    and queued at junctions, 20+ m/s on highways), so the pooled table is read with its split's mix."""
+    layouts = sequence_scene_layouts(test)
+    if layouts is None:
+        return []
+    lines = ["## Table I by scene layout", ""]
+    claim_1 = CLAIMS[0][1]
+    for layout in SCENE_LAYOUTS:
+        keep = layouts == layout
+        if not keep.any():
+            continue
+        subset = {unit: _sequences(counts, keep) for unit, counts in units.items() if unit[0] == "I"}
+        keyed = {(t, m, s): subset[unit_of(t, m, s)] for t, m, s in
+                 {(c.table, name, seed) for c in claim_1 for name in (c.better, c.worse) for seed in seeds}}
+        lines += [f"### {layout} ({int(keep.sum())} of {len(layouts)} test sequences)", "",
+                  *table_lines(subset, "I", TABLE_I, LAYOUT_METRICS, seeds), ""]
+        for c in claim_1:
+            r = compare(keyed, seeds, c)
+            lines.append(f"- {LABELS[c.better]} − {LABELS[c.worse]}, {c.metric}: {r['margin']:+.4f} "
+                         f"[{r['ci95'][0]:+.4f}, {r['ci95'][1]:+.4f}], {r['seeds_agreeing']}/{r['seeds']} seeds agree: "
+                         f"{r['verdict']}")
+        lines.append("")
+    return lines
+
+
+def checkpoint_lines(setup: common.Setup, seeds) -> list[str]:
+    """Which validation chose each learned model's checkpoint (lowest validation loss), of the
+    run's last: a model whose best is its last was still improving when its budget ended, so its
+    numbers are a lower bound on what it can do (read from each run's ``metrics.jsonl``)."""
+    learned = [m for m in dict.fromkeys(TABLE_I + TABLE_II) if m not in NOT_LEARNED]
+    lines = ["| method | " + " | ".join(f"seed {s}: best / last step" for s in seeds) + " |",
+             "|---|" + "---:|" * len(seeds)]
+    at_last = counted = 0
+    for method in learned:
+        cells = []
+        for seed in seeds:
+            validations = [r for r in plots.read_metrics(common.seeded(setup, seed).out / "models" / method) if "val_loss" in r]
+            if not validations:
+                cells.append("-")
+                continue
+            best = min(validations, key=lambda r: r["val_loss"])
+            cells.append(f"{best['step']} / {validations[-1]['step']}")
+            at_last, counted = at_last + (best is validations[-1]), counted + 1
+        lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + " |")
+    return [f"{at_last} of {counted} models had their lowest validation loss at their last validation (still "
+            "improving when the budget ended).", "", *lines]
+
+
 def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dict, seeds, test: SequenceDataset,
                  stage_seconds: dict) -> str:
     keyed = {(t, m, s): units[unit_of(t, m, s)] for t, methods in (("I", TABLE_I), ("II", TABLE_II))
@@ -274,6 +333,8 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
               "![Fig. 6](fig6_dynamic_retention.png)", "",
               "## Table II (target: the vehicles perceived in the input)", "",
               *table_lines(units, "II", TABLE_II, TABLE_II_METRICS, seeds), "",
+              *layout_lines(units, test, seeds),
+              "## Checkpoints chosen on validation", "", *checkpoint_lines(setup, seeds), "",
               "## Wall time per stage", "", "| stage | seconds |", "|---|---:|",
               *[f"| {stage} | {seconds:.0f} |" for stage, seconds in stage_seconds.items()], ""]
     markdown = "\n".join(lines)

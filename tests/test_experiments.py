@@ -44,6 +44,9 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     verdicts = [line for line in markdown.splitlines() if line.startswith("- **")]
     assert len(verdicts) == len(study.CLAIMS) and all(v.split("**")[1] in ("HOLDS", "FAILS", "NOT DECIDED") for v in verdicts)
     assert "test split** (1 sequences" in markdown and "No training was cut by a time cap." in markdown
+    # One validation per model (1 epoch): each model's best is its last, which the report says.
+    assert f"{2 * len(learned)} of {2 * len(learned)} models had their lowest validation loss at their last" in markdown
+    assert "| PredRNN v2 | 1 / 1 | 1 / 1 |" in markdown
     assert (tiny_setup.out / "fig6_dynamic_retention.png").stat().st_size > 10_000
     units = sorted(p.relative_to(tiny_setup.out / "evals") for p in (tiny_setup.out / "evals").rglob("*.json"))
     assert len(units) == 2 + 2 * len(learned)  # the methods that are not learned once, not per seed
