@@ -1,6 +1,6 @@
 """The whole pipeline on the simulated world in one command (the README's main job).
 
-    python -m experiments.demo [--config experiments/configs/demo.py] [--set FIELD=VALUE] [--train-steps 240] [--out DIR]
+    python -m experiments.demo [--config experiments/configs/demo.py] [--set FIELD=VALUE] [--train-steps 480] [--out DIR]
 
 simulate (the built-in traffic world, lidar) -> filter (the DOGM of every sweep) -> dataset
 (sequences of the config: at the default `experiments/configs/demo.py`, 136 scenes, 240
@@ -8,9 +8,9 @@ training sequences, built by 2 processes) -> train the forecaster and PredRNN v2
 same number of optimiser steps (``DEMO_STEPS``: the same models on every machine for a seed) ->
 evaluate them with persistence and the filter's own forward prediction on the test split
 (Table I's metrics, Fig. 6) -> Fig. 4-like panels -> ``<out>/demo/report.md``, whose path is
-printed at the end. About 25 minutes on a 2-core CPU at the defaults (half of it the dataset);
-``--config experiments/configs/quick.py`` is the same on a fifth of the training data (about
-15 minutes, and there the forecaster overfits and loses to PredRNN v2). Bigger:
+printed at the end. About 30 minutes on a 2-core CPU at the defaults (a third of it the dataset);
+``--config experiments/configs/quick.py`` is the same on a fifth of the training data (a
+smaller dataset to build; there the forecaster overfits: README, "The demo's size"). Bigger:
 ``--train-steps`` (per model), or ``--config experiments/configs/paper.py`` (a GPU job); every
 step is resumable and reuses what is already built or trained under ``--out``. The study over seeds that decides the paper's claims is `experiments.study`.
 """
@@ -31,7 +31,10 @@ from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from experiments import ablation, common, compare_ogm, figures
 
 DEMO_METHODS = ("persistence", "filter_forecast", "predrnn", "ours_all")
-DEMO_STEPS = 240  # optimiser steps per model (6 epochs of the demo config's 240 training sequences)
+# Optimiser steps per model (12 epochs of the demo config's 240 training sequences): the study's
+# budget. At 240 PredRNN v2's checkpoint was still a faint haze that the post-processing turned
+# into soft-IoU and retention, and the demo's verdict was the budget's, not the methods'.
+DEMO_STEPS = 480
 DEMO_CONFIG = common.DEFAULT_CONFIG.parent / "demo.py"
 
 

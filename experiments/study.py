@@ -335,7 +335,9 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
               *table_lines(units, "II", TABLE_II, TABLE_II_METRICS, seeds), "",
               *layout_lines(units, test, seeds),
               "## Checkpoints chosen on validation", "", *checkpoint_lines(setup, seeds), "",
-              "## Wall time per stage", "", "| stage | seconds |", "|---|---:|",
+              "## Wall time per stage", "",
+              "A trained model's time is that of its last training run (one resumed from a checkpoint counts the "
+              "steps after it only).", "", "| stage | seconds |", "|---|---:|",
               *[f"| {stage} | {seconds:.0f} |" for stage, seconds in stage_seconds.items()], ""]
     markdown = "\n".join(lines)
     if not common.is_primary():
