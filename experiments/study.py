@@ -248,6 +248,13 @@ def table_lines(units: dict, table: str, methods, metric_columns, seeds) -> list
     return lines
 
 
+def comparison_line(r: dict, bullet: str) -> str:
+    """One `compare` result as a report line: the difference, its interval, the seeds, the verdict."""
+    c = r["comparison"]
+    return (f"{bullet}{LABELS[c.better]} − {LABELS[c.worse]}, {c.metric}: {r['margin']:+.4f} "
+            f"[{r['ci95'][0]:+.4f}, {r['ci95'][1]:+.4f}], {r['seeds_agreeing']}/{r['seeds']} seeds agree: {r['verdict']}")
+
+
 def _sequences(counts: tuple, keep: np.ndarray) -> tuple:
     """A unit's per-sequence counts restricted to the sequences ``keep`` ``(N,)`` bool marks."""
     return tuple(type(part)(*(np.asarray(leaf)[keep] for leaf in part)) for part in counts)
@@ -267,16 +274,10 @@ def layout_lines(units: dict, test: SequenceDataset, seeds) -> list[str]:
         if not keep.any():
             continue
         subset = {unit: _sequences(counts, keep) for unit, counts in units.items() if unit[0] == "I"}
-        keyed = {(t, m, s): subset[unit_of(t, m, s)] for t, m, s in
-                 {(c.table, name, seed) for c in claim_1 for name in (c.better, c.worse) for seed in seeds}}
+        keyed = {("I", m, s): subset[unit_of("I", m, s)] for m in TABLE_I for s in seeds}
         lines += [f"### {layout} ({int(keep.sum())} of {len(layouts)} test sequences)", "",
-                  *table_lines(subset, "I", TABLE_I, LAYOUT_METRICS, seeds), ""]
-        for c in claim_1:
-            r = compare(keyed, seeds, c)
-            lines.append(f"- {LABELS[c.better]} − {LABELS[c.worse]}, {c.metric}: {r['margin']:+.4f} "
-                         f"[{r['ci95'][0]:+.4f}, {r['ci95'][1]:+.4f}], {r['seeds_agreeing']}/{r['seeds']} seeds agree: "
-                         f"{r['verdict']}")
-        lines.append("")
+                  *table_lines(subset, "I", TABLE_I, LAYOUT_METRICS, seeds), "",
+                  *[comparison_line(compare(keyed, seeds, c), "- ") for c in claim_1], ""]
     return lines
 
 
@@ -323,11 +324,7 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
     for title, comparisons in CLAIMS:
         results = [compare(keyed, seeds, c) for c in comparisons]
         lines.append(f"- **{claim_verdict(results)}** — {title}")
-        for r in results:
-            c = r["comparison"]
-            lines.append(f"  - {LABELS[c.better]} − {LABELS[c.worse]}, {c.metric}: {r['margin']:+.4f} "
-                         f"[{r['ci95'][0]:+.4f}, {r['ci95'][1]:+.4f}], {r['seeds_agreeing']}/{r['seeds']} seeds agree: "
-                         f"{r['verdict']}")
+        lines += [comparison_line(r, "  - ") for r in results]
     lines += ["", "## Table I (target: every annotated vehicle)", "",
               *table_lines(units, "I", TABLE_I, TABLE_I_METRICS, seeds), "",
               "![Fig. 6](fig6_dynamic_retention.png)", "",
