@@ -4,8 +4,8 @@ The paper's grid (600 x 600 at 0.1 m), nuScenes-like scans (~34.7k beams) of the
 scene, particle counts 2^16 .. 2^20 (newborn particles N/8), batch 1 and 8 (`vmap`). The filter
 is warmed up for 10 steps on the scene so that particles and masses are spread as in use; then
 one step on that state is timed. JAX timings include drawing the random numbers; the NumPy
-reference is handed pre-drawn ones. Medians of ``--repeats`` runs; compile time is reported
-separately. Milliseconds are per grid update (a batch of 8 counts 8 updates).
+reference is handed pre-drawn ones. Medians of ``--repeats`` runs after 3 warm-up calls; compile time is
+reported separately. Milliseconds are per grid update (a batch of 8 counts 8 updates).
 
     python -m benchmarks.filter_throughput            # full table (a few minutes on 2 cores)
     python -m benchmarks.filter_throughput --quick    # 2^16 and 2^18, batch 1 only
@@ -23,6 +23,9 @@ import numpy as np
 
 from dogm_jax.filter import FilterParams, dogm, reference
 from dogm_jax.sim import synthetic
+
+
+WARMUP_CALLS = 3
 
 
 def median_ms(fn, repeats):
@@ -54,6 +57,10 @@ def bench_config(params, seq, batch, repeats, numpy_repeats):
     start = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - start
+    # The first calls after the compile run ~1.5x slower here (allocation, caches); they are
+    # warm-up, not the step's cost.
+    for _ in range(WARMUP_CALLS):
+        jax.block_until_ready(fn(*args))
     jax_ms = median_ms(lambda: fn(*args), repeats)
     compile_s = max(first - jax_ms / 1e3, 0.0)
 
@@ -68,7 +75,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--log2-particles", type=int, nargs="+", default=[16, 18, 20])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 8])
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--numpy-repeats", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="2^16 and 2^18 at batch 1, fewer repeats")
     args = parser.parse_args()
