@@ -24,7 +24,6 @@ import numpy as np
 from dogm_jax.filter import FilterParams, dogm, reference
 from dogm_jax.sim import synthetic
 
-
 WARMUP_CALLS = 3
 
 
