@@ -8,7 +8,6 @@ import pytest
 from conftest import box_world
 
 from dogm_jax.filter import FilterParams, draw_step_noise, init, reference, run, step, step_with_noise
-from dogm_jax.filter.fusion import materialize
 from dogm_jax.grid import GridSpec
 
 
@@ -80,24 +79,6 @@ def test_vmap_over_a_batch_equals_each_sequence(small_params, simulate_small):
         final_i, out_i = run(init(small_params), s.points, s.mask, s.sensor_poses, s.dts, small_params, keys[i])
         chex.assert_trees_all_close(jax.tree_util.tree_map(lambda a: a[i], final_b), final_i, atol=1e-5)
         chex.assert_trees_all_close(out_b.image[i], out_i.image, atol=1e-5)
-
-
-@pytest.mark.parametrize("value", [
-    np.array([1.5, -0.0, np.nan, np.inf, -np.inf, 3e-39], np.float32),  # NaN, signed zero, a subnormal
-    np.arange(12, dtype=np.int32).reshape(3, 4) - 6,
-    np.array([[True, False], [False, True]]),
-    np.zeros((0, 3), np.float32),
-])
-def test_materialize_returns_its_input_bit_for_bit_under_jit_and_vmap(value):
-    same = lambda a, b: a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
-    assert same(np.asarray(jax.jit(materialize)(value)), value)
-    batch = np.stack([value, value[::-1]])
-    assert same(np.asarray(jax.jit(jax.vmap(materialize))(batch)), batch)
-    # Inside a computation whose result feeds a gather (the case it exists for).
-    index = jnp.zeros((7,), jnp.int32)
-    if value.size:
-        gathered = jax.jit(lambda v: materialize(jnp.flip(jnp.flip(v)).reshape(-1))[index])(value)
-        assert same(np.asarray(gathered), np.full(7, value.reshape(-1)[0]))
 
 
 def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_params, simulate_small):

@@ -68,7 +68,6 @@ import jax
 import jax.numpy as jnp
 
 from dogm_jax.checks import check_shape
-from dogm_jax.filter.fusion import materialize
 from dogm_jax.filter.params import FilterParams
 from dogm_jax.filter.sensor import Evidence, SensorDiagnostics, inverse_sensor_model, neighbourhood_min
 
@@ -214,6 +213,10 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
     # Mid-point integration: the velocity noise is an acceleration over the step.
     x = p.x + 0.5 * (p.vx + vx) * dt + sig_p * noise.position[:, 0]
     y = p.y + 0.5 * (p.vy + vy) * dt + sig_p * noise.position[:, 1]
+    # Materialise the moved particles once. Without the barrier XLA fuses the noise transform
+    # (erf_inv of the random bits) into each of the many consumers of x, y, vx, vy and computes
+    # it over and over (measured on CPU: 55 ms per step instead of ~30 ms).
+    x, y, vx, vy = jax.lax.optimization_barrier((x, y, vx, vy))
     live = p.weight > 0
     finite = jnp.isfinite(x) & jnp.isfinite(y) & jnp.isfinite(vx) & jnp.isfinite(vy)
     cell, inside = grid.flat_index(jnp.stack([jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)], -1))
@@ -458,9 +461,9 @@ def resample(particles: Particles, num_particles: int, u0) -> Particles:
     """Systematic resampling to ``num_particles`` particles of equal weight (total mass kept)."""
     idx = systematic_indices(particles.weight, num_particles, u0)
     total = jnp.sum(particles.weight)
-    # One row gather of the four fields: gathering them separately made XLA fuse (and
-    # recompute) their producers into each of four gathers, ~5 ms each at 2^18.
-    stacked = jnp.stack([particles.x, particles.y, particles.vx, particles.vy], 1)
+    # One row gather from a materialised (M, 4) array: gathering the four fields separately
+    # made XLA fuse (and recompute) their producers into each gather, ~5 ms each at 2^18.
+    stacked = jax.lax.optimization_barrier(jnp.stack([particles.x, particles.y, particles.vx, particles.vy], 1))
     drawn = stacked[idx]
     weight = jnp.full((num_particles,), total / num_particles, jnp.float32)
     return Particles(drawn[:, 0], drawn[:, 1], drawn[:, 2], drawn[:, 3], weight)
@@ -488,11 +491,9 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     motion = motion_evidence(state.motion, pred, evidence, dt, params)
     post = update(pred, evidence, motion, params)
 
-    # The cell factors are materialised before the per-particle gather: fused into it, their
-    # whole chain (sensor model, update) was recomputed for each of the N particles (~6 ms of
-    # a 600 x 600 step at N = 2^18 on a 2-core CPU).
-    particle_factor = materialize(post.particle_factor)
-    persistent = pred.particles._replace(weight=pred.particles.weight * particle_factor.reshape(-1)[pred.cell])
+    persistent = pred.particles._replace(
+        weight=pred.particles.weight * post.particle_factor.reshape(-1)[pred.cell]
+    )
     near_velocity, near_mass = local_mean_velocity(persistent, pred.cell, params)
     newborn, placed = birth(post.dynamic_birth, noise, params, near_velocity, near_mass)
     placed_birth = jnp.where(placed, post.dynamic_birth, 0.0)
@@ -504,18 +505,14 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
 
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), persistent, newborn)
     particles = resample(both, params.num_particles, noise.resample_u0)
-    # The newborn particles carry exactly the placed birth mass. Summed over the cells instead,
-    # as sum(placed_birth), it made XLA recompute the systematic sampling's counts inside the
-    # reduction (~12 ms of a 600 x 600 step).
-    newborn_mass = jnp.sum(newborn.weight)
     new_state = FilterState(free, static, dynamic, unknown, particles, motion)
     diagnostics = StepDiagnostics(
         sensor=sensor_diag,
         dt_invalid=dt_invalid,
         particles_left_grid=pred.left_grid,
         particles_nonfinite=pred.nonfinite,
-        newborn_mass=newborn_mass,
-        unplaced_birth_mass=jnp.sum(post.dynamic_birth) - newborn_mass,
+        newborn_mass=jnp.sum(placed_birth),
+        unplaced_birth_mass=jnp.sum(unplaced_birth),
         dynamic_mass=jnp.sum(dynamic),
     )
     return new_state, diagnostics

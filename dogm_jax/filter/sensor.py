@@ -25,7 +25,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dogm_jax.filter.fusion import materialize
 from dogm_jax.filter.params import FilterParams
 
 
@@ -174,12 +173,10 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     cx, cy = grid.cell_centers()
     dx, dy = cx - sensor_xy[0], cy - sensor_xy[1]
     cell_range = jnp.hypot(dx, dy)  # (H, W)
-    # One gather of a (bins, 3) table by a materialised bin index: fused into three gathers,
-    # the azimuth of every cell ran in each gather's scalar loop (~4 ms per step).
-    cell_bin = materialize(azimuth_bin(dx, dy, num_bins))
-    bin_table = jnp.stack([jnp.where(has_hit, r_hit, 0.0), has_hit.astype(jnp.float32), r_reach], -1)
-    cell_hit, cell_has_hit, cell_reach = jnp.moveaxis(bin_table[cell_bin], -1, 0)
-    cell_has_hit = cell_has_hit > 0.5
+    cell_bin = azimuth_bin(dx, dy, num_bins)
+    cell_hit = jnp.take(jnp.where(has_hit, r_hit, 0.0), cell_bin)
+    cell_has_hit = jnp.take(has_hit, cell_bin)
+    cell_reach = jnp.take(r_reach, cell_bin)
 
     in_range = cell_range <= params.max_range_m
     z = (cell_range - cell_hit) / params.hit_range_std_m
