@@ -1,7 +1,8 @@
 """Where one DOGM grid update spends its time: the XLA kernels of the jitted step, from a trace.
 
-The benchmark's setting (`benchmarks.filter_throughput`): the paper's grid (600 x 600 at 0.1 m),
-the synthetic street scene warmed up for 10 steps, batch 1 (``--batch 8``: `vmap`). The step
+The benchmark's timed call (`benchmarks.filter_throughput.step_call`): the paper's grid
+(600 x 600 at 0.1 m), the synthetic street scene warmed up for 10 steps, batch 1 (``--batch 8``:
+`vmap`), the key an argument. The step
 runs ``--repeats`` times under `jax.profiler.trace`; the table lists the kernels (XLA fusions,
 scatters, ...) by their time per step, with the shape each one writes, read from the compiled
 HLO. A kernel that XLA splits over both cores counts both halves, so the kernel total can exceed
@@ -21,14 +22,11 @@ import pathlib
 import platform
 import re
 import tempfile
-import time
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-from benchmarks.filter_throughput import warm_state
-from dogm_jax.filter import FilterParams, dogm
+from benchmarks.filter_throughput import WARMUP_CALLS, median_ms, step_call
+from dogm_jax.filter import FilterParams
 from dogm_jax.sim import synthetic
 
 # Trace events of the runtime itself, not kernels.
@@ -67,28 +65,15 @@ def main():
     n = 2**args.log2_particles
     params = FilterParams(num_particles=n, num_birth_particles=n // 8)
     seq = synthetic.simulate(synthetic.street_world(0), 11, 0.1, jax.random.key(0), ego_velocity=(5.0, 0.0))
-    state = warm_state(params, seq, jax.random.key(0))
-    inputs = tuple(jnp.asarray(a[10]) for a in (seq.points, seq.mask, seq.sensor_poses, seq.dts))
-    if args.batch == 1:
-        fn = jax.jit(lambda s, *a: dogm.step(s, *a, params, jax.random.key(1)))
-        fn_args = (state, *inputs)
-    else:
-        batched = jax.vmap(dogm.step, in_axes=(0, 0, 0, 0, 0, None, 0))
-        fn = jax.jit(lambda s, k, *a: batched(s, *a, params, k))
-        rep = lambda a: jnp.broadcast_to(a, (args.batch,) + a.shape)
-        fn_args = (jax.tree_util.tree_map(rep, state), jax.random.split(jax.random.key(1), args.batch), *map(rep, inputs))
-    for _ in range(3):  # compile and warm up
+    fn, fn_args, _, _ = step_call(params, seq, args.batch)
+    for _ in range(1 + WARMUP_CALLS):  # compile and warm up
         jax.block_until_ready(fn(*fn_args))
-    wall = []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*fn_args))
-        wall.append(1e3 * (time.perf_counter() - start))
+    wall_ms = median_ms(lambda: fn(*fn_args), args.repeats)
     times = kernel_times(fn, fn_args, args.repeats)
     shapes = kernel_shapes(fn, fn_args)
     print(f"# DOGM step by XLA kernel: 600x600 at 0.1 m, 2^{args.log2_particles} particles, batch {args.batch}, "
           f"jax {jax.__version__} on {jax.devices()[0].platform}, {platform.processor() or platform.machine()}; "
-          f"{args.repeats} traced steps; untraced step {np.median(wall):.1f} ms (median)")
+          f"{args.repeats} traced steps; untraced step {wall_ms:.1f} ms (median)")
     print("| kernel | writes | ms per step | share of the kernels |")
     print("|---|---|---:|---:|")
     kernels = sum(times.values())

@@ -41,18 +41,24 @@ def warm_state(params, seq, key):
     return jax.block_until_ready(state)
 
 
-def bench_config(params, seq, batch, repeats, numpy_repeats):
-    t = 10  # the timed step uses scan 10 on the warmed state
+def step_call(params, seq, batch):
+    """The timed call: ``(fn, args, state, (points, mask, pose, dt))``, one jitted step (``vmap``-ped
+    over a batch of copies when ``batch > 1``) on the state warmed up over ``seq``'s first 10 scans,
+    fed scan 10; the key is an argument, as in `dogm.run`."""
+    t = 10
     state = warm_state(params, seq, jax.random.key(0))
     points, mask, pose, dt = (jnp.asarray(a[t]) for a in (seq.points, seq.mask, seq.sensor_poses, seq.dts))
     if batch == 1:
-        fn = dogm.step
-        args = (state, points, mask, pose, dt, params, jax.random.key(1))
-    else:
-        fn = jax.jit(jax.vmap(dogm.step, in_axes=(0, 0, 0, 0, 0, None, 0)))
-        rep = lambda a: jnp.broadcast_to(a, (batch,) + a.shape)
-        args = (jax.tree_util.tree_map(rep, state), rep(points), rep(mask), rep(pose), rep(dt), params,
-                jax.random.split(jax.random.key(1), batch))
+        return dogm.step, (state, points, mask, pose, dt, params, jax.random.key(1)), state, (points, mask, pose, dt)
+    fn = jax.jit(jax.vmap(dogm.step, in_axes=(0, 0, 0, 0, 0, None, 0)))
+    rep = lambda a: jnp.broadcast_to(a, (batch,) + a.shape)
+    args = (jax.tree_util.tree_map(rep, state), rep(points), rep(mask), rep(pose), rep(dt), params,
+            jax.random.split(jax.random.key(1), batch))
+    return fn, args, state, (points, mask, pose, dt)
+
+
+def bench_config(params, seq, batch, repeats, numpy_repeats):
+    fn, args, state, (points, mask, pose, dt) = step_call(params, seq, batch)
     start = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - start
