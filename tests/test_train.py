@@ -69,6 +69,41 @@ def test_block_shapes():
         ForecasterConfig.quick(grid_size=30)
 
 
+def test_fast_layer_forms_compute_the_reference_layers():
+    """The train step's faster forms are the same functions: `layers.UpConv` (stride 2 as a
+    sub-pixel conv) against `nnx.ConvTranspose` from the same parameters, values and kernel
+    gradients; `ConvLSTMCell.sequence` / `SpatialGRU.sequence` (the inputs' share of the gate
+    convs batched over time) against stepping the cells."""
+    x = jax.random.normal(jax.random.key(0), (3, 6, 4, 5))
+    for stride, bias in ((2, False), (2, True), (1, False)):
+        ours = layers.UpConv(5, 7, (3, 3), strides=(stride, stride), padding="SAME", use_bias=bias, rngs=nnx.Rngs(1))
+        reference = nnx.ConvTranspose(5, 7, (3, 3), strides=(stride, stride), padding="SAME", use_bias=bias, rngs=nnx.Rngs(1))
+        if bias:  # a nonzero bias, so that adding it is tested
+            ours.bias[...] = reference.bias[...] = jnp.arange(7.0)
+        assert jnp.array_equal(ours.kernel[...], reference.kernel[...])
+        assert ours(x).shape == reference(x).shape == (3, 6 * stride, 4 * stride, 7)
+        np.testing.assert_allclose(ours(x), reference(x), atol=2e-6)
+    kernel = reference.kernel[...]
+    grad = lambda f: jax.grad(lambda k: jnp.sum(jnp.sin(f(x, k))))(jnp.tile(kernel[..., :1], (1, 1, 1, 7)))
+    np.testing.assert_allclose(grad(layers.conv_transpose_stride2), grad(lambda v, k: jax.lax.conv_transpose(v, k, (2, 2), "SAME")),
+                               atol=5e-5)
+
+    frames = jax.random.normal(jax.random.key(1), (2, 5, 8, 8, 6))
+    cell = layers.ConvLSTMCell(6, 4, rngs=nnx.Rngs(2))
+    state, stepped = cell.initial_state(frames[:, 0]), []
+    for i in range(5):
+        h, state = cell(frames[:, i], state)
+        stepped.append(h)
+    np.testing.assert_allclose(cell.sequence(frames), jnp.stack(stepped, 1), atol=1e-6)
+    gru = layers.SpatialGRU(6, 8, rngs=nnx.Rngs(3))
+    h0 = jax.random.normal(jax.random.key(2), (2, 8, 8, 8))
+    h, stepped = h0, []
+    for i in range(5):
+        h = gru(frames[:, i], h)
+        stepped.append(h)
+    np.testing.assert_allclose(gru.sequence(frames, h0), jnp.stack(stepped, 1), atol=2e-6)
+
+
 def test_sampled_futures_differ_and_the_mean_is_deterministic():
     model = Forecaster(TINY_MODEL, rngs=nnx.Rngs(1))
     batch = random_batch(np.random.default_rng(1))

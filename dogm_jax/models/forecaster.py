@@ -121,18 +121,12 @@ class Forecaster(nnx.Module):
         if c.use_map:
             m = self.map_encoder(map_image)
             frames = jnp.concatenate([frames, jnp.broadcast_to(m[:, None], frames.shape[:1] + (t,) + m.shape[1:])], -1)
-        # Time order through the stack; each layer feeds its hidden sequence to the next. Ten
-        # steps are unrolled (a Python loop under jit): on CPU this runs ~2x faster than a
+        # Time order through the stack; each layer feeds its hidden sequence to the next. The
+        # ten steps are unrolled (a Python loop under jit): on CPU this runs ~2x faster than a
         # `lax.scan` over time, for about the same compile time.
-        sequence = [frames[:, i] for i in range(t)]
         for lstm in self.lstms:
-            state = lstm.initial_state(sequence[0])
-            outputs = []
-            for frame in sequence:
-                out, state = lstm(frame, state)
-                outputs.append(out)
-            sequence = outputs
-        return sequence[-1]
+            frames = lstm.sequence(frames)
+        return frames[:, -1]
 
     def future_distribution(self, present_state, future_targets):
         """(mu, log sigma) of the future distribution from H_t and the targets at t+0.5 ... t+2.5.
@@ -147,19 +141,16 @@ class Forecaster(nnx.Module):
     def predict_states(self, present_state, latent):
         """``[H_t, s_1 .. s_n]`` ``(B, 1 + n_future, h, w, C)`` from H_t and a latent ``(B, latent_dim)``."""
         c = self.config
-        z = jnp.broadcast_to(latent[:, None, None, :], present_state.shape[:3] + (c.latent_dim,))
-        inputs = [z] * c.n_future  # FIERY: the same sample at every future step
+        b, n = present_state.shape[0], c.n_future
+        # FIERY: the same sample at every future step
+        inputs = jnp.broadcast_to(latent[:, None, None, None, :], (b, n) + present_state.shape[1:3] + (c.latent_dim,))
         for gru, blocks in zip(self.grus, self.gru_blocks):
-            h = present_state
-            outputs = []
-            for x in inputs:
-                h = gru(x, h)
-                y = h
-                for block in blocks:
-                    y = block(y)
-                outputs.append(y)
-            inputs = outputs
-        return jnp.stack([present_state] + inputs, axis=1)
+            # Each GRU layer starts from H_t; its blocks act on each step's state (all n at once).
+            y = gru.sequence(inputs, present_state).reshape((b * n,) + present_state.shape[1:])
+            for block in blocks:
+                y = block(y)
+            inputs = y.reshape((b, n) + y.shape[1:])
+        return jnp.concatenate([present_state[:, None], inputs], axis=1)
 
     def decode(self, states):
         """Logits ``(B, T, H, W, 1)`` from states ``(B, T, h, w, C)`` (time folded into the batch)."""

@@ -80,6 +80,53 @@ class Encoder(nnx.Module):
         return x
 
 
+_CHANNELS_LAST = ("NHWC", "HWIO", "NHWC")
+# Sub-pixel phases of a 3-tap, stride-2, "SAME" transposed convolution, per axis: output 2i reads
+# input i - 1 with tap 0 and input i with tap 2; output 2i + 1 reads input i with tap 1. Row a
+# lists, for the window (input i - 1, input i), the kernel tap that each reads (3: a zero tap).
+_PHASE_TAPS = ((0, 2), (3, 1))
+
+
+def conv_transpose_stride2(x, kernel):
+    """``lax.conv_transpose(x, kernel, (2, 2), "SAME")`` of a 3 x 3 kernel, as one stride-1 conv.
+
+    x ``(B, H, W, Cin)``, kernel ``(3, 3, Cin, Cout)`` -> ``(B, 2H, 2W, Cout)``. The four output
+    phases (row parity, column parity) are each a 2 x 2 conv of ``x``: one conv with ``4 Cout``
+    outputs, then depth-to-space. The same numbers (up to float rounding), but its kernel
+    gradient is a dense conv: XLA's CPU backend computes the gradient of a base-dilated conv
+    (the transposed conv's own form) with a slow generic loop, 17 % of the quick forecaster's
+    train step (`benchmarks.train_throughput`).
+    """
+    b, h, w, cin = x.shape
+    cout = kernel.shape[-1]
+    padded = jnp.pad(kernel, ((0, 1), (0, 1), (0, 0), (0, 0)))  # (4, 4, Cin, Cout), row / column 3 zero
+    taps = jnp.asarray(_PHASE_TAPS)  # (phase, window offset)
+    # phases[u, v, :, a, b, :] = padded[taps[a, u], taps[b, v]]
+    phases = padded[taps.T[:, None, :, None], taps.T[None, :, None, :]]  # (2, 2, 2, 2, Cin, Cout): u, v, a, b
+    phases = jnp.moveaxis(phases, (2, 3), (3, 4)).reshape(2, 2, cin, 4 * cout)
+    y = jax.lax.conv_general_dilated(x, phases.astype(x.dtype), (1, 1), ((1, 0), (1, 0)), dimension_numbers=_CHANNELS_LAST)
+    y = y.reshape(b, h, w, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5)
+    return y.reshape(b, 2 * h, 2 * w, cout)
+
+
+class UpConv(nnx.ConvTranspose):
+    """`nnx.ConvTranspose` (same parameters, same numbers) that computes the 3 x 3, stride-2,
+    "SAME" case by `conv_transpose_stride2`; any other case as `nnx.ConvTranspose`."""
+
+    def __call__(self, inputs):
+        if (tuple(self.kernel_size), _pair(self.strides), self.padding, self.transpose_kernel, self.mask,
+                _pair(self.kernel_dilation), inputs.ndim) != ((3, 3), (2, 2), "SAME", False, None, (1, 1), 4):
+            return super().__call__(inputs)
+        y = conv_transpose_stride2(inputs, self.kernel[...])
+        return y if self.bias is None else y + self.bias[...]
+
+
+def _pair(value) -> tuple[int, int]:
+    if value is None:
+        return (1, 1)
+    return (value, value) if isinstance(value, int) else tuple(value)
+
+
 class Decoder(nnx.Module):
     """Frame decoder: transposed 3x3 convs mirroring the encoder's strides, then a 1x1 to logits."""
 
@@ -87,7 +134,7 @@ class Decoder(nnx.Module):
         chans = (in_ch,) + tuple(widths)
         self.layers = nnx.List()
         for i, s in enumerate(strides):
-            self.layers.append(nnx.ConvTranspose(chans[i], chans[i + 1], (3, 3), strides=(s, s), padding="SAME", use_bias=False, rngs=rngs))
+            self.layers.append(UpConv(chans[i], chans[i + 1], (3, 3), strides=(s, s), padding="SAME", use_bias=False, rngs=rngs))
             self.layers.append(nnx.GroupNorm(chans[i + 1], num_groups=_groups(chans[i + 1]), rngs=rngs))
         self.head = nnx.Conv(chans[-1], out_ch, (1, 1), rngs=rngs)
 
@@ -110,7 +157,35 @@ class ConvLSTMCell(nnx.Module):
 
     def __call__(self, x, state):
         h, c = state
-        i, f, g, o = jnp.split(self.gates(jnp.concatenate([x, h], -1)), 4, axis=-1)
+        return self._update(self.gates(jnp.concatenate([x, h], -1)), c)
+
+    def sequence(self, frames):
+        """The hidden states ``(B, T, H, W, hidden)`` over ``frames`` ``(B, T, H, W, in_ch)`` from the
+        zero state: the same numbers as stepping `__call__` (up to float rounding).
+
+        The gate conv is linear, ``conv([x, h]) = conv_x(x) + conv_h(h)``: the inputs' share is one
+        conv over all ``T`` frames (a ``T`` times larger batch, which XLA's CPU convs run faster
+        per frame) and only the hidden share stays in the recurrence (none at step 0, h = 0).
+        """
+        b, t = frames.shape[:2]
+        kernel, bias = self.gates.kernel[...], self.gates.bias[...]
+        in_ch = kernel.shape[2] - self.hidden
+        flat = frames.reshape((b * t,) + frames.shape[2:])
+        from_inputs = jax.lax.conv_general_dilated(flat, kernel[:, :, :in_ch], (1, 1), "SAME", dimension_numbers=_CHANNELS_LAST) + bias
+        from_inputs = from_inputs.reshape((b, t) + from_inputs.shape[1:])
+        h, c = self.initial_state(frames[:, 0])
+        hidden = []
+        for i in range(t):  # unrolled: on CPU ~2x faster than a lax.scan (`Forecaster.encode`)
+            gates = from_inputs[:, i]
+            if i:
+                gates = gates + jax.lax.conv_general_dilated(h, kernel[:, :, in_ch:], (1, 1), "SAME", dimension_numbers=_CHANNELS_LAST)
+            h, (_, c) = self._update(gates, c)
+            hidden.append(h)
+        return jnp.stack(hidden, axis=1)
+
+    @staticmethod
+    def _update(gates, c):
+        i, f, g, o = jnp.split(gates, 4, axis=-1)
         c = jax.nn.sigmoid(f + 1.0) * c + jax.nn.sigmoid(i) * jnp.tanh(g)  # +1: forget-gate bias
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
         return h, (h, c)
@@ -132,6 +207,28 @@ class SpatialGRU(nnx.Module):
         z, r = jnp.split(jax.nn.sigmoid(self.update_reset(jnp.concatenate([x, h], -1))), 2, axis=-1)
         candidate = nnx.relu(self.norm(self.candidate(jnp.concatenate([x, (1.0 - r) * h], -1))))
         return (1.0 - z) * h + z * candidate
+
+    def sequence(self, inputs, h):
+        """The hidden states ``(B, T, H, W, hidden)`` over ``inputs`` ``(B, T, H, W, in_ch)`` from
+        ``h`` ``(B, H, W, hidden)``: the same numbers as stepping `__call__` (up to float rounding).
+        As `ConvLSTMCell.sequence`, the inputs' share of both convs is one conv over all ``T``."""
+        b, t = inputs.shape[:2]
+        flat = inputs.reshape((b * t,) + inputs.shape[2:])
+        in_ch = flat.shape[-1]
+        update_kernel, candidate_kernel = self.update_reset.kernel[...], self.candidate.kernel[...]
+
+        def conv(x, kernel):
+            return jax.lax.conv_general_dilated(x, kernel, (1, 1), "SAME", dimension_numbers=_CHANNELS_LAST)
+
+        update_from_inputs = (conv(flat, update_kernel[:, :, :in_ch]) + self.update_reset.bias[...]).reshape((b, t) + h.shape[1:-1] + (-1,))
+        candidate_from_inputs = conv(flat, candidate_kernel[:, :, :in_ch]).reshape((b, t) + h.shape[1:])
+        hidden = []
+        for i in range(t):
+            z, r = jnp.split(jax.nn.sigmoid(update_from_inputs[:, i] + conv(h, update_kernel[:, :, in_ch:])), 2, axis=-1)
+            candidate = nnx.relu(self.norm(candidate_from_inputs[:, i] + conv((1.0 - r) * h, candidate_kernel[:, :, in_ch:])))
+            h = (1.0 - z) * h + z * candidate
+            hidden.append(h)
+        return jnp.stack(hidden, axis=1)
 
 
 class DistributionModule(nnx.Module):

@@ -55,7 +55,7 @@ from dogm_jax.checks import check_fields, check_shape, integer, number, one_of
 from dogm_jax.errors import ConfigError
 from dogm_jax.eval.postprocess import dogm_to_vehicles
 from dogm_jax.models.family import ModelFamily
-from dogm_jax.models.layers import ConvLSTMCell
+from dogm_jax.models.layers import ConvLSTMCell, UpConv
 from dogm_jax.models.losses import OGM_OBJECTIVES, ogm_loss
 
 KINDS = ("predrnn", "taa_convlstm", "lmc_memory")
@@ -230,7 +230,7 @@ class MotionMemory(nnx.Module):
         self.context_encoder = MotionEncoder(in_ch, hidden, dim, rngs=rngs)  # phase 1: the long sequence
         self.matching_encoder = MotionEncoder(in_ch, hidden, dim, rngs=rngs)  # phase 2: the inputs alone
         self.slots = nnx.Param(jax.random.normal(rngs.params(), (slots, dim)))
-        self.embed = nnx.ConvTranspose(dim, hidden, (3, 3), strides=(2, 2), padding="SAME", rngs=rngs)
+        self.embed = UpConv(dim, hidden, (3, 3), strides=(2, 2), padding="SAME", rngs=rngs)
 
     def __call__(self, frames, phase: int):
         """frames ``(B, T, h, w, C)`` (patch grid) -> the recalled context ``(B, h, w, hidden)``."""
