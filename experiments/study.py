@@ -1,12 +1,15 @@
 """The study that decides the paper's claims: Table I, Table II and the retention curve over seeds.
 
-    python -m experiments.study --config experiments/configs/medium.py --seeds 0 1 2 [--train-steps N] [--num-workers N] [--out DIR]
+    python -m experiments.study --config experiments/configs/medium.py --seeds 0 1 2 [--train-steps N] [--num-workers N] [--out DIR] [--evals DIR]
 
 One command, resumable: the dataset (built with ``--num-workers`` processes), every learned model of
 every seed (trained by optimiser steps, the same budget for every learned method; its checkpoint
 selected by validation loss) and every evaluation (a method on the **test** split for a seed:
-its per-sequence counts in ``<out>/evals/``) is a unit, skipped when it is done and still
-matches its config, checkpoint and dataset. ``<out>/study.md`` is rewritten after each seed:
+its per-sequence counts in ``--evals``, default ``<out>/evals/``) is a unit, skipped when it is
+done and still matches its config, budget and dataset (`unit_key`). An evaluation unit needs
+nothing of the run that made it, so units made in other sessions or on other machines (copied or
+committed into ``--evals``) are reused without their models: the seeds of one report can be
+trained in different runs. ``<out>/study.md`` is rewritten after each seed:
 
 - Table I (every annotated vehicle the target) and Table II (perceived vehicles): each metric's
   mean ± std over seeds, and the 95 % bootstrap interval of the seed mean over test sequences
@@ -46,7 +49,8 @@ TABLE_II = ablation.VARIANTS  # target: the perceived vehicles
 NOT_LEARNED = ("persistence", "filter_forecast")
 BASELINES = ("predrnn", "taa_convlstm", "lmc_memory")
 LABELS = {**compare_ogm.LABELS, **ablation.LABELS}
-UNIT_FORMAT = 2  # of the evaluation units (2: with the strict retention counts)
+UNIT_FORMAT = 3  # of the evaluation units (2: with the strict retention counts; 3: keyed by the
+# budget and every split's shards, compressed, with the checkpoint's validation steps)
 # A diagnostic beside the paper's retention (p > 0.1): a forecast that spreads a faint haze over
 # the area the post-processing keeps clears 0.1 at every vehicle without locating any.
 STRICT_RETENTION = 0.5
@@ -97,15 +101,15 @@ def _digest(value) -> str:
 
 
 def save_counts(path: pathlib.Path, per_sequence: tuple, meta: dict):
-    """An evaluation unit: per-sequence counts (``.npz``: occupancy, retention at p > 0.1 and at
-    the diagnostic `STRICT_RETENTION`) and then its meta (``.json``, written last: a unit
-    without it is incomplete)."""
+    """An evaluation unit: per-sequence counts (``.npz``, compressed: occupancy, retention at
+    p > 0.1 and at the diagnostic `STRICT_RETENTION`) and then its meta (``.json``, written last:
+    a unit without it is incomplete)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     occupancy, retention, strict = per_sequence
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **{f"occupancy.{k}": np.asarray(v) for k, v in occupancy._asdict().items()},
-             **{f"retention.{k}": np.asarray(v) for k, v in retention._asdict().items()},
-             **{f"strict.{k}": np.asarray(v) for k, v in strict._asdict().items()})
+    np.savez_compressed(tmp, **{f"occupancy.{k}": np.asarray(v) for k, v in occupancy._asdict().items()},
+                        **{f"retention.{k}": np.asarray(v) for k, v in retention._asdict().items()},
+                        **{f"strict.{k}": np.asarray(v) for k, v in strict._asdict().items()})
     tmp.replace(path.with_suffix(".npz"))
     path.with_suffix(".json").write_text(json.dumps(meta, indent=1))
 
@@ -126,28 +130,46 @@ def load_counts(path: pathlib.Path, key: str, sequences: int) -> tuple | None:
 
 
 def unit_key(setup: common.Setup, method: str, test: SequenceDataset) -> str | None:
-    """What an evaluation unit's numbers depend on: the unit format, the method, the test shards'
-    checksums and, for a learned method, its config and trained steps (None: not trained to its
-    budget yet, `common.finished_budget`)."""
-    dataset_key = test.manifest["splits"]["test"]["shards"]
+    """What an evaluation unit's numbers depend on: the unit format, the method, the shards'
+    checksums (the test split's; for a learned method every split's) and, for a learned method,
+    its config and budget (None: not trained to its budget yet, `common.finished_budget`).
+
+    The key names no file of this machine, so a unit is its own record: units copied to another
+    ``--evals`` folder (another session, another machine with the same dataset) are reused
+    without their models. Where a model's ``trained.json`` is here, it decides; where it is not,
+    the unit is valid as the evaluation of a model trained to its budget."""
+    splits = test.manifest["splits"]
     if method in NOT_LEARNED:
-        return _digest([UNIT_FORMAT, method, dataset_key])
+        return _digest([UNIT_FORMAT, method, splits["test"]["shards"]])
+    config = common.variant(setup, method)
+    reached = {"max_steps": config.train.max_steps, "epochs": config.train.epochs}
     marker = setup.out / "models" / method / "trained.json"
-    if not marker.is_file():
-        return None
-    done, config = json.loads(marker.read_text()), common.variant(setup, method)
-    if not common.finished_budget(done, config.train):
-        return None
-    return _digest([UNIT_FORMAT, method, config.resume_key(), done["step"], dataset_key])
+    if marker.is_file():
+        done = json.loads(marker.read_text())
+        if not common.finished_budget(done, config.train):
+            return None
+        if done["status"] == "time cap reached":  # cut short: its numbers are of the step it reached
+            reached = {"time cap at step": done["step"]}
+    data = {name: split["shards"] for name, split in sorted(splits.items())}
+    return _digest([UNIT_FORMAT, method, config.resume_key(), reached, data])
 
 
-def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDataset, out: pathlib.Path,
+def validation_steps(setup: common.Setup, method: str) -> list[int] | None:
+    """``[best, last]``: the step of the lowest validation loss (the checkpoint evaluated) and of
+    the last validation of ``method``'s training run (from its ``metrics.jsonl``); None without one."""
+    validations = [r for r in plots.read_metrics(setup.out / "models" / method) if "val_loss" in r]
+    if not validations:
+        return None
+    return [min(validations, key=lambda r: r["val_loss"])["step"], validations[-1]["step"]]
+
+
+def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDataset, evals: pathlib.Path,
                   log=print) -> tuple[tuple, dict]:
     """``(per-sequence counts, meta)`` of ``method`` in ``table`` on the test split (trained
-    first if needed); computed once, then read back. The counts: ``(OccupancyCounts,
-    RetentionCounts at p > 0.1, RetentionCounts at STRICT_RETENTION)``."""
+    first if needed); computed once into ``evals``, then read back. The counts:
+    ``(OccupancyCounts, RetentionCounts at p > 0.1, RetentionCounts at STRICT_RETENTION)``."""
     seed = "none" if method in NOT_LEARNED else setup.out.name
-    path = out / "evals" / seed / f"table{table}" / method
+    path = evals / seed / f"table{table}" / method
     key = unit_key(setup, method, test)
     found = load_counts(path, key, len(test)) if key is not None else None
     if found is not None:
@@ -169,6 +191,7 @@ def evaluate_unit(setup: common.Setup, table: str, method: str, test: SequenceDa
     meta = {"key": key, "method": method, "table": table, "seed": seed, "checkpoint": checkpoint,
             "train_seconds": trained.seconds if trained is not None else 0.0,
             "train_status": trained.status if trained is not None else "not learned",
+            "validation_steps": validation_steps(setup, method) if method not in NOT_LEARNED else None,
             "eval_seconds": time.perf_counter() - evaluated_from}
     if common.is_primary():
         save_counts(path, per_sequence, meta)
@@ -281,24 +304,24 @@ def layout_lines(units: dict, test: SequenceDataset, seeds) -> list[str]:
     return lines
 
 
-def checkpoint_lines(setup: common.Setup, seeds) -> list[str]:
+def checkpoint_lines(metas: dict, seeds) -> list[str]:
     """Which validation chose each learned model's checkpoint (lowest validation loss), of the
-    run's last: a model whose best is its last was still improving when its budget ended, so its
-    numbers are a lower bound on what it can do (read from each run's ``metrics.jsonl``)."""
+    run's last (the units' `validation_steps`): a model whose best is its last was still
+    improving when its budget ended, so its numbers are a lower bound on what it can do."""
     learned = [m for m in dict.fromkeys(TABLE_I + TABLE_II) if m not in NOT_LEARNED]
+    steps = {(meta["method"], meta["seed"]): meta["validation_steps"] for meta in metas.values()}
     lines = ["| method | " + " | ".join(f"seed {s}: best / last step" for s in seeds) + " |",
              "|---|" + "---:|" * len(seeds)]
     at_last = counted = 0
     for method in learned:
         cells = []
         for seed in seeds:
-            validations = [r for r in plots.read_metrics(common.seeded(setup, seed).out / "models" / method) if "val_loss" in r]
-            if not validations:
+            best_last = steps.get((method, f"seed-{seed}"))
+            if best_last is None:
                 cells.append("-")
                 continue
-            best = min(validations, key=lambda r: r["val_loss"])
-            cells.append(f"{best['step']} / {validations[-1]['step']}")
-            at_last, counted = at_last + (best is validations[-1]), counted + 1
+            cells.append(f"{best_last[0]} / {best_last[1]}")
+            at_last, counted = at_last + (best_last[0] == best_last[1]), counted + 1
         lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + " |")
     return [f"{at_last} of {counted} models had their lowest validation loss at their last validation (still "
             "improving when the budget ended).", "", *lines]
@@ -331,14 +354,16 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
               "## Table II (target: the vehicles perceived in the input)", "",
               *table_lines(units, "II", TABLE_II, TABLE_II_METRICS, seeds), "",
               *layout_lines(units, test, seeds),
-              "## Checkpoints chosen on validation", "", *checkpoint_lines(setup, seeds), "",
+              "## Checkpoints chosen on validation", "", *checkpoint_lines(metas, seeds), "",
               "## Wall time per stage", "",
               "A trained model's time is that of its last training run (one resumed from a checkpoint counts the "
-              "steps after it only).", "", "| stage | seconds |", "|---|---:|",
+              "steps after it only); a unit computed in another run (another `--evals` folder's) keeps that run's "
+              "times.", "", "| stage | seconds |", "|---|---:|",
               *[f"| {stage} | {seconds:.0f} |" for stage, seconds in stage_seconds.items()], ""]
     markdown = "\n".join(lines)
     if not common.is_primary():
         return markdown
+    out.mkdir(parents=True, exist_ok=True)  # (a study whose units were all made elsewhere wrote nothing here yet)
     (out / "study.md").write_text(markdown)
     curves = {LABELS[m]: [metrics.retention(evaluation.pool(units[unit_of("I", m, s)])[1])[metrics.DYNAMIC] for s in seeds]
               for m in TABLE_I}
@@ -347,13 +372,16 @@ def write_report(setup: common.Setup, out: pathlib.Path, units: dict, metas: dic
     return markdown
 
 
-def run(setup: common.Setup, seeds, workers: int = 1, log=print) -> str:
-    """Build, train, evaluate (each step resumable) and write the report; returns its markdown."""
+def run(setup: common.Setup, seeds, workers: int = 1, evals: pathlib.Path | None = None, log=print) -> str:
+    """Build, train, evaluate (each step resumable) and write the report; returns its markdown.
+    The evaluation units go to ``evals`` (default ``<out>/evals``), where any found valid are
+    reused (`unit_key`)."""
     if not seeds or len(set(seeds)) != len(seeds):
         raise ConfigError(f"--seeds must be distinct seeds, got {list(seeds)}")
     if setup.base.data.source == "sim" and setup.base.data.num_test_scenes < 1:
         raise ConfigError(f"{setup.config_path}: the study reports on a test split; set data.num_test_scenes > 0")
     out = setup.out
+    evals = out / "evals" if evals is None else pathlib.Path(evals)
     start = time.perf_counter()
     common.ensure_dataset(setup, log, workers=workers)
     stage_seconds = {f"dataset ({workers} process{'es' if workers > 1 else ''}; 0 if it was built before)":
@@ -370,7 +398,7 @@ def run(setup: common.Setup, seeds, workers: int = 1, log=print) -> str:
                 unit = unit_of(table, method, seed)
                 if unit in units:
                     continue
-                units[unit], metas[unit] = evaluate_unit(seed_setup, table, method, test, out, log)
+                units[unit], metas[unit] = evaluate_unit(seed_setup, table, method, test, evals, log)
                 meta = metas[unit]
                 for stage, seconds in ((f"train {method} ({meta['seed']})", meta["train_seconds"]),
                                        (f"evaluate {method}, table {table} ({meta['seed']})", meta["eval_seconds"])):
@@ -385,11 +413,14 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
     parser.add_argument("--num-workers", type=int, default=common.default_workers(),
                         help="processes building the dataset (default: the cores this process may use, %(default)s)")
+    parser.add_argument("--evals", type=pathlib.Path, default=None,
+                        help="folder of the evaluation units, read and written (default: <out>/evals); units "
+                             "copied there from another run are reused without their models")
     args = parser.parse_args(argv)
     setup = common.setup_from_args(args)
     if args.out is None:
         setup = dataclasses.replace(setup, out=setup.out / "study")
-    print(run(setup, args.seeds, workers=args.num_workers))
+    print(run(setup, args.seeds, workers=args.num_workers, evals=args.evals))
     print(f"report: {setup.out / 'study.md'}")
 
 

@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import signal
 
 import numpy as np
@@ -32,7 +33,7 @@ def tiny_setup(tiny_dataset, tmp_path):
     return common.Setup("tests/test_experiments.py (tiny)", base, ogm, tmp_path / "experiments")
 
 
-def test_study_then_tables_figures_and_report(tiny_setup):
+def test_study_then_tables_figures_and_report(tiny_setup, tmp_path):
     # The study at 2 seeds trains every learned method of Tables I and II per seed and scores
     # them on the test split; the single-seed scripts then reuse seed 0's models.
     log = []
@@ -66,6 +67,15 @@ def test_study_then_tables_figures_and_report(tiny_setup):
     assert [p for p, t in written().items() if t != before[p]] == [damaged.with_suffix(".json")]
     with pytest.raises(ConfigError, match="distinct"):
         study.run(tiny_setup, [0, 0])
+    # The units are their own record: copied to another run's --evals (another session, with the
+    # same dataset but none of the models), they are reused, not retrained, and give the same
+    # report, checkpoint table included.
+    elsewhere = dataclasses.replace(tiny_setup, out=tmp_path / "another-session")
+    copied = tmp_path / "committed-units"
+    shutil.copytree(tiny_setup.out / "evals", copied)
+    log.clear()
+    assert numbers(study.run(elsewhere, [0, 1], evals=copied, log=log.append)) == numbers(markdown)
+    assert not any("training " in line for line in log) and not any(elsewhere.out.rglob("trained.json"))
 
     seed0 = common.seeded(tiny_setup, 0)
     log.clear()
