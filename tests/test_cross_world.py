@@ -132,6 +132,7 @@ def test_a_dataset_builds_on_the_sumo_world_with_its_traffic_fields(sumo_tiny_da
     assert subset["windows"] == 1 and subset["perceived_per_window"] == traffic_statistics(train, dataset_step_s(train)).perceived[1]
 
 
+@pytest.mark.slow
 def test_traffic_script_and_the_cross_world_study_at_a_tiny_size(tiny_dataset, sumo_tiny_dataset, tmp_path, capsys):
     hw_root, _ = tiny_dataset
     sumo_root, sumo_config, _ = sumo_tiny_dataset

@@ -120,6 +120,7 @@ def test_resizing_preserves_vehicle_area():
     assert area(geometry.boxes_mask(coarse, boxes), coarse) == pytest.approx(true_area, rel=0.1)
 
 
+@pytest.mark.slow
 def test_killed_build_resumes_in_parallel_to_the_same_bytes(built, tmp_path):
     # The reference was built serially in one process; this build is killed after one shard and
     # resumed by two spawned workers (each a process that simulates other scenes than the serial

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 from conftest import TINY
 
 from dogm_jax.sim.scene import SimSource, draw_recipe
@@ -77,6 +78,7 @@ def file_digests(root: pathlib.Path) -> dict:
             for shard in s["shards"] for name, info in shard["files"].items()}
 
 
+@pytest.mark.slow
 def test_a_build_killed_and_resumed_with_mixed_scene_types_is_byte_identical(tmp_path):
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     subprocess.run([sys.executable, "-c", BUILD, str(whole)], check=True, cwd=REPO, capture_output=True, timeout=600)

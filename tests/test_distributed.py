@@ -32,6 +32,9 @@ from dogm_jax.train.loop import restore_trained, train
 REPO = pathlib.Path(__file__).parent.parent
 STEPS = 6  # 2 training sequences, global batch 2: one step per epoch, validated and checkpointed each
 HEARTBEAT_S = 10
+# Generous limits: on a loaded 2-core machine the 2-process run (two compiles of the train step,
+# no cache) took over 300 s to its first checkpoint. A hang still fails, only later.
+TIMEOUT_S = 900
 
 CONFIG = """
 import dataclasses
@@ -75,14 +78,14 @@ def launch_two(config_file, workdir, *extra):
             for i in range(2)]
 
 
-def finish(processes, timeout=400):
+def finish(processes, timeout=TIMEOUT_S):
     outputs = [p.communicate(timeout=timeout) for p in processes]
     return [(p.returncode, out, err) for p, (out, err) in zip(processes, outputs)]
 
 
 def run_one(config_file, workdir, devices: int, *extra):
     result = subprocess.run(train_command(config_file, workdir, *extra), cwd=REPO, env=environment(devices),
-                            capture_output=True, text=True, timeout=400)
+                            capture_output=True, text=True, timeout=TIMEOUT_S)
     assert result.returncode == 0, result.stderr[-3000:]
     return result.stdout
 
@@ -116,7 +119,7 @@ def test_multi_process_training_equals_one_process(config_file, tmp_path):
 
     # 1. Two processes; the second is killed once the first checkpoint has committed.
     first, second = launch_two(config_file, chain)
-    deadline = time.monotonic() + 300
+    deadline = time.monotonic() + TIMEOUT_S
     while not (chain / "checkpoints" / "1").is_dir():
         assert time.monotonic() < deadline and first.poll() is None, "no checkpoint from the 2-process run"
         time.sleep(0.05)
@@ -128,7 +131,7 @@ def test_multi_process_training_equals_one_process(config_file, tmp_path):
           f"exit status {code}")
     assert code != 0 and f"finished at step {STEPS}" not in out
     assert "another task died" in err or "heartbeat" in err, err[-2000:]
-    assert stopped_after < HEARTBEAT_S + 30
+    assert stopped_after < HEARTBEAT_S + 60
 
     # 2. The same command again resumes from the last checkpoint and stops at a budget of 3 steps.
     results = finish(launch_two(config_file, chain, "--set", "train.max_steps=3"))

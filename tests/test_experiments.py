@@ -33,6 +33,7 @@ def tiny_setup(tiny_dataset, tmp_path):
     return common.Setup("tests/test_experiments.py (tiny)", base, ogm, tmp_path / "experiments")
 
 
+@pytest.mark.slow
 def test_study_then_tables_figures_and_report(tiny_setup, tmp_path):
     # The study at 2 seeds trains every learned method of Tables I and II per seed and scores
     # them on the test split; the single-seed scripts then reuse seed 0's models.

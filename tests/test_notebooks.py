@@ -20,6 +20,7 @@ def test_notebook_is_committed_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, f"{path.name} has outputs: clear them"
 
 
+@pytest.mark.slow
 def test_notebooks_execute_at_their_tiny_size(tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

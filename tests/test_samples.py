@@ -157,6 +157,7 @@ def two_futures(branch: int, size: int = 32):
     return y
 
 
+@pytest.mark.slow
 def test_samples_cover_both_futures_of_a_toy_world_with_two():
     """One past, two equally likely futures: the samples of a forecaster trained with KL free bits
     go both ways. (With the paper's loss, at 300 steps, the latent stays unused, KL ~0.04 nats,

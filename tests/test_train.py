@@ -177,14 +177,17 @@ def test_gradients_are_finite_and_a_tiny_batch_is_overfit():
     tx = optax.adam(3e-3)
     graphdef, state = steps.create_state(TINY_MODEL, tx, seed=0)
     batch = random_batch(np.random.default_rng(2), batch=2, density=0.05)
-    grads = jax.grad(lambda p: steps._loss(p, graphdef, batch, jnp.zeros((2, 8)), TINY_MODEL, steps.LossConfig(), "train")[0])(state.params)
-    leaves = jax.tree.leaves(grads)
-    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves) and any(float(jnp.abs(g).max()) > 0 for g in leaves)
     step = steps.jit_train_step(graphdef, tx, TINY_MODEL)
     first = None
     for _ in range(150):
         state, metrics = step(state, batch)
-        first = float(metrics["loss"]) if first is None else first
+        if first is None:
+            # The norm of the gradient tree is finite only if every gradient is (a NaN or an inf
+            # in any leaf makes it non-finite), and positive only if some gradient is nonzero.
+            # (Read from the jitted step: an eager jax.grad of the model took ~20-60 s here.)
+            grad_norm = float(metrics["grad_norm"])
+            assert np.isfinite(grad_norm) and grad_norm > 0, grad_norm
+            first = float(metrics["loss"])
     last = float(metrics["loss"])
     print(f"overfit: loss {first:.4f} -> {last:.4f}")
     assert last < first / 5
