@@ -184,7 +184,7 @@ def test_gradients_are_finite_and_a_tiny_batch_is_overfit():
         if first is None:
             # The norm of the gradient tree is finite only if every gradient is (a NaN or an inf
             # in any leaf makes it non-finite), and positive only if some gradient is nonzero.
-            # (Read from the jitted step: an eager jax.grad of the model took ~20-60 s here.)
+            # (Read from the jitted step: an eager jax.grad of the model took 64 s on this loaded CPU.)
             grad_norm = float(metrics["grad_norm"])
             assert np.isfinite(grad_norm) and grad_norm > 0, grad_norm
             first = float(metrics["loss"])
