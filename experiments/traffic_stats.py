@@ -7,7 +7,10 @@ markdown table: share of perceived vehicles moving, perceived vehicles and movin
 per window, ego and vehicle speed percentiles, windows with a slow ego and at junctions, and how
 the future branches (straight / turn / lane change). ``--by-layout`` splits each simulated
 dataset into its scenes at intersections and roundabouts and its highways and through roads
-(`dogm_jax.sim.traffic.scene_layout`).
+(`dogm_jax.sim.traffic.scene_layout`). ``--cues`` adds a second table: how far each input cue
+alone (occupancy, occupancy on the drivable area, the annotation and the detector semantics)
+tells the vehicles from the rest of the occupancy at the present frame
+(`dogm_jax.eval.input_cues`), the evidence behind the study's claim 4.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 from dogm_jax.data.build import sequence_scene_layouts
 from dogm_jax.data.loader import SequenceDataset
 from dogm_jax.errors import ConfigError
+from dogm_jax.eval import input_cues
 from dogm_jax.eval.traffic_stats import dataset_step_s, markdown_table, traffic_statistics
 from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from experiments import common
@@ -47,6 +51,16 @@ def summaries(datasets: list[str], split: str, by_layout: bool = False) -> dict[
     return found
 
 
+def cue_separations(datasets: list[str], split: str) -> dict[str, dict]:
+    """``NAME=FOLDER`` (or ``FOLDER``) -> that split's `input_cues.cue_separation`."""
+    found = {}
+    for spec in datasets:
+        name, _, folder = spec.rpartition("=") if "=" in spec else ("", "", spec)
+        dataset = SequenceDataset(folder, split)
+        found[name or dataset.manifest["config"]["name"]] = input_cues.cue_separation(dataset)
+    return found
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m experiments.traffic_stats", description=__doc__.replace("``", ""),
                                             formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -55,8 +69,12 @@ def main(argv=None):
     parser.add_argument("--out", help="also write the table to this markdown file")
     parser.add_argument("--by-layout", action="store_true",
                         help="split simulated datasets into intersections / roundabouts and highways / through roads")
+    parser.add_argument("--cues", action="store_true",
+                        help="also tabulate how well each input cue alone separates vehicles from other occupancy")
     args = parser.parse_args(argv)
     table = markdown_table(summaries(args.dataset, args.split, args.by_layout))
+    if args.cues:
+        table += "\n\n" + input_cues.markdown_table(cue_separations(args.dataset, args.split))
     print(table)
     if args.out:
         pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,7 @@ from test_train import TINY_MODEL
 from dogm_jax.config import ExperimentConfig, TrainConfig
 from dogm_jax.data.build import build_dataset, make_source, sequence_scene_layouts, sequence_scene_types
 from dogm_jax.data.loader import SequenceDataset
+from dogm_jax.eval import input_cues
 from dogm_jax.eval.traffic_stats import (
     MANEUVERS,
     TRAFFIC_FIELDS,
@@ -21,6 +22,7 @@ from dogm_jax.eval.traffic_stats import (
     traffic_statistics,
     window_traffic,
 )
+from dogm_jax.grid import GridSpec
 from dogm_jax.models.ogm import OGMConfig
 from dogm_jax.sim.scene import draw_recipe
 from dogm_jax.sim.traffic import SCENE_LAYOUTS, scene_layout
@@ -99,6 +101,49 @@ def test_maneuvers_by_hand():
     assert MANEUVERS[maneuvers(box, present, moving)[1]] == "straight"
 
 
+def test_input_cues_by_hand():
+    # 10 x 10 cells of 1 m (row 0 at x = 9.5, col 0 at y = 9.5); one car over x, y in [4, 6]:
+    # rows 4-5, cols 4-5. At the present frame (the last) its 4 cells are occupied, and 3 others:
+    # (0, 0) on the drivable area (rows 3-6 and that cell), (9, 9) and (9, 8) off it.
+    grid = GridSpec(0.0, 10.0, 0.0, 10.0, 1.0)
+    dogm = np.zeros((2, 10, 10, 3), np.uint8)
+    dogm[0, ..., 2] = 255  # the earlier frame is all occupied: only the present one counts
+    car = [(4, 4), (4, 5), (5, 4), (5, 5)]
+    for r, c in car + [(0, 0), (9, 9), (9, 8)]:
+        dogm[1, r, c, 1] = 255
+    drivable = np.zeros((10, 10), np.uint8)
+    drivable[3:7], drivable[0, 0] = 1, 1
+    semantics = np.zeros((2, 2, 10, 10), np.uint8)
+    semantics[0, 1, 4, 4] = semantics[0, 1, 4, 5] = 255  # annotations: two full labels,
+    semantics[0, 1, 5, 4] = semantics[0, 1, 5, 5] = semantics[0, 1, 0, 0] = 60  # three partial (one on clutter)
+    semantics[0, 1, 2, 2] = 255  # a label on a cell not occupied: not a cue
+    semantics[1, 1, 4, 4] = semantics[1, 1, 9, 9] = 255  # detector: one car cell, one clutter cell
+    box = np.zeros((2, 2, 6), np.float32)
+    box[0, :] = 5.0, 5.0, 0.0, 2.0, 2.0, 1.5
+    raw = {"dogm": dogm, "semantics": semantics, "drivable": drivable, "vehicle_id": np.array([7, -1]),
+           "vehicle_box": box, "vehicle_present": np.array([[1, 1], [0, 0]], np.uint8)}
+    counts = input_cues.cue_counts(raw, grid)
+    # (vehicle cells marked, other cells marked, vehicle cells missed), in `CUES` order
+    assert counts.tolist() == [[4, 3, 0], [4, 1, 0], [4, 1, 0], [2, 0, 2], [1, 1, 3], [1, 1, 3]]
+
+    class Dataset:
+        network_grid = grid
+
+        def __len__(self):
+            return 2
+
+        def raw(self, index, fields=None):
+            assert set(fields) == set(input_cues.CUE_FIELDS)
+            return raw
+
+    separation = input_cues.cue_separation(Dataset())
+    assert separation["occupied on the drivable area"] == {"precision": 0.8, "recall": 1.0, "vehicle_cells": 8, "other_cells": 2}
+    assert separation["annotation semantics, label > 0.5"]["precision"] == 1.0
+    assert separation["annotation semantics, label > 0.5"]["recall"] == 0.5
+    table = input_cues.markdown_table({"hand": separation})
+    assert "| hand | occupied | 0.571 | 1.000 | 8 | 6 |" in table
+
+
 @pytest.fixture(scope="module")
 def sumo_tiny_dataset(tmp_path_factory):
     """TINY on the SUMO world (a grid and a freeway scene type), built once."""
@@ -127,6 +172,12 @@ def test_a_dataset_builds_on_the_sumo_world_with_its_traffic_fields(sumo_tiny_da
     assert list(sequence_scene_layouts(train)) == [scene_layout(t) for t in types]
     with pytest.raises(ValueError, match="unknown scene type"):
         scene_layout("sumo-motorway")
+    # Every cue marks a subset of the occupied cells, which hold every occupied vehicle cell.
+    cues = input_cues.cue_separation(train)
+    assert cues["occupied"]["recall"] == 1.0 and cues["occupied"]["vehicle_cells"] > 0
+    for cue in input_cues.CUES[1:]:
+        assert cues[cue]["vehicle_cells"] <= cues["occupied"]["vehicle_cells"]
+        assert cues[cue]["other_cells"] <= cues["occupied"]["other_cells"]
     # Statistics of a subset are those of its sequences alone.
     subset = traffic_statistics(train, dataset_step_s(train), indices=[1]).summary()
     assert subset["windows"] == 1 and subset["perceived_per_window"] == traffic_statistics(train, dataset_step_s(train)).perceived[1]
@@ -140,6 +191,10 @@ def test_traffic_script_and_the_cross_world_study_at_a_tiny_size(tiny_dataset, s
                         "--out", str(tmp_path / "stats.md")])
     printed = capsys.readouterr().out
     assert "| figure | highway-env | sumo |" in printed and (tmp_path / "stats.md").read_text().startswith("| figure |")
+    traffic_stats.main(["--dataset", f"sumo={sumo_root}", "--split", "train", "--cues"])
+    printed = capsys.readouterr().out
+    assert "| dataset | cue | precision | recall | vehicle cells | other cells |" in printed
+    assert sum(line.startswith("| sumo | ") for line in printed.splitlines()) == len(input_cues.CUES)
     traffic_stats.main(["--dataset", f"sumo={sumo_root}", "--split", "train", "--by-layout"])
     columns = [c.strip() for c in capsys.readouterr().out.splitlines()[0].strip("|").split("|")][1:]
     assert columns and all(c.startswith("sumo: ") and c.removeprefix("sumo: ") in SCENE_LAYOUTS for c in columns)
