@@ -29,14 +29,19 @@ from dogm_jax.sim.traffic import SCENE_LAYOUTS
 from experiments import common
 
 
+def named_split(spec: str, split: str) -> tuple[str, str, SequenceDataset]:
+    """``NAME=FOLDER`` (or ``FOLDER``: the dataset's own name) -> ``(name, folder, that split)``."""
+    name, _, folder = spec.rpartition("=") if "=" in spec else ("", "", spec)
+    dataset = SequenceDataset(folder, split)
+    return name or dataset.manifest["config"]["name"], folder, dataset
+
+
 def summaries(datasets: list[str], split: str, by_layout: bool = False) -> dict[str, dict]:
     """``NAME=FOLDER`` (or ``FOLDER``) -> that split's `TrafficStats.summary`; with ``by_layout``
     one entry per `SCENE_LAYOUTS` entry (``NAME: LAYOUT``) instead."""
     found = {}
     for spec in datasets:
-        name, _, folder = spec.rpartition("=") if "=" in spec else ("", "", spec)
-        dataset = SequenceDataset(folder, split)
-        name = name or dataset.manifest["config"]["name"]
+        name, folder, dataset = named_split(spec, split)
         step_s = dataset_step_s(dataset)
         if not by_layout:
             found[name] = traffic_statistics(dataset, step_s).summary()
@@ -53,12 +58,7 @@ def summaries(datasets: list[str], split: str, by_layout: bool = False) -> dict[
 
 def cue_separations(datasets: list[str], split: str) -> dict[str, dict]:
     """``NAME=FOLDER`` (or ``FOLDER``) -> that split's `input_cues.cue_separation`."""
-    found = {}
-    for spec in datasets:
-        name, _, folder = spec.rpartition("=") if "=" in spec else ("", "", spec)
-        dataset = SequenceDataset(folder, split)
-        found[name or dataset.manifest["config"]["name"]] = input_cues.cue_separation(dataset)
-    return found
+    return {name: input_cues.cue_separation(dataset) for name, _, dataset in (named_split(spec, split) for spec in datasets)}
 
 
 def main(argv=None):

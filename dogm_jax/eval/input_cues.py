@@ -6,7 +6,7 @@ from its stored fields, at each sequence's present frame (the last input DOGM):
 
 - the occupied cells: S + D > 0.5 in the input DOGM (`OCCUPIED`); every cue below marks a subset;
 - the vehicle cells: the occupied cells inside the box at t of a vehicle stored with the sequence
-  (`dogm_jax.data.loader.vehicle_masks`; the ego is not one of them);
+  (``vehicle_box`` at the first target time; the ego is not one of them);
 - the cues (`CUES`): every occupied cell; the occupied cells on the drivable area (what the map
   raster can tell, ``drivable``); the occupied cells with a vehicle label from the annotation
   semantics and from the simulated detector's (``semantics`` sources 0 and 1), any label or a
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dogm_jax.data.loader import vehicle_masks
+from dogm_jax import geometry
 
 OCCUPIED = 0.5
 CUES = ("occupied", "occupied on the drivable area", "annotation semantics, any label", "annotation semantics, label > 0.5",
@@ -37,10 +37,11 @@ def cue_counts(raw: dict, grid) -> np.ndarray:
 
     grid: the dataset's `SequenceDataset.network_grid`.
     """
-    present = np.asarray(raw["dogm"][-1], np.float32) / 255.0  # (h, w, 3) [unknown, dynamic, static]
-    occupied = present[..., 1] + present[..., 2] > OCCUPIED
-    masks = vehicle_masks(raw, grid)  # (V, T, h, w)
-    vehicle = occupied & (masks[:, 0].any(0) if len(masks) else np.zeros_like(occupied))
+    now = np.asarray(raw["dogm"][-1], np.float32) / 255.0  # (h, w, 3) [unknown, dynamic, static]
+    occupied = now[..., 1] + now[..., 2] > OCCUPIED
+    # The boxes at t (target time 0) of the real vehicles present then.
+    at_t = (np.asarray(raw["vehicle_id"]) >= 0) & (np.asarray(raw["vehicle_present"])[:, 0] == 1)
+    vehicle = occupied & geometry.boxes_mask(grid, np.asarray(raw["vehicle_box"])[at_t, 0])
     # A network cell's label is the share of its filter cells labelled (area-resized), and a car's
     # visible face fills only part of the cells it touches: any label, and a majority label.
     label = np.asarray(raw["semantics"][:, -1])  # (2, h, w) uint8: annotations, detector
