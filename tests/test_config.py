@@ -118,3 +118,15 @@ def test_dataset_and_nuscenes_errors_are_project_errors(tmp_path):
     out = run_script("experiments.make_dataset", "--config", str(pathlib.Path(common.DEFAULT_CONFIG).parent / "nuscenes.py"),
                      "--set", f"data.nuscenes.dataroot={tmp_path / 'none'}", cwd=tmp_path)
     assert out.returncode == 2 and out.stderr.startswith("error: ") and "NUSCENES_DATAROOT" in out.stderr, out.stderr
+
+
+def test_a_config_without_the_edge_velocity_keeps_the_digests_of_before_it():
+    """Stored configs from before the edge velocity read back without it, and a config that turns
+    it off stores what they stored (so the medium study's committed units keep their keys)."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    from dogm_jax.filter.params import EDGE_FIELDS
+    on = BuildConfig()
+    off = dataclasses.replace(on, filter=on.filter.replace(edge_velocity=False))
+    stored_off, stored_on = json.loads(off.to_json()), json.loads(on.to_json())
+    assert not set(EDGE_FIELDS) & set(stored_off["filter"]) and set(EDGE_FIELDS) <= set(stored_on["filter"])
+    assert config_from_json(stored_off) == off and config_from_json(stored_on) == on

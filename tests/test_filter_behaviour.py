@@ -159,15 +159,16 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
 
 
 # The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s) are asserted where
-# they are met (receding, oncoming); crossing (the aperture problem) and turning (a constant-
-# velocity particle model lags the turn) are held to what was measured (1.3 / 1.8 m/s).
+# they are met (receding, oncoming, crossing: 0.39 / 0.65 m/s with the edge velocity, 1.33 / 1.44
+# without); turning (a constant-velocity particle model lags the turn) is held to what was
+# measured (1.8 m/s).
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [
         ("away 12 m/s, ego 5 m/s", synthetic.vehicle_scene("away", 12.0, 5.0), 0.9, 0.5, 1.0),
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
         ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.85, 2.1, 2.2),
-        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.6, 1.6, 1.7),
+        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.7, 0.5, 1.0),
     ],
 )
 def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s,
@@ -182,3 +183,76 @@ def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_param
     assert result.mean_velocity_error[20] < max_error_2s
     assert result.cell_velocity_error[20] < max_cell_error_2s
     assert np.nanmax(result.static_dynamic_share[counted]) < 0.01
+
+
+def _edge_ages(params, velocity, now_s=1.0, length_m=4.0, width_m=2.0):
+    """``(2, H, W)`` event ages of a ``length x width`` box that has moved at ``velocity`` (m/s,
+    grid frame) from the grid centre for ``now_s`` seconds, seen as a 10 Hz filter sees it: a cell
+    *arrives* when the box first covers it, *departs* when the box last covered it (ages from
+    `dogm.edge_events`' point of view; cells covered at the start never arrived)."""
+    grid = params.grid
+    x, y = (np.broadcast_to(c, grid.shape) for c in grid.cell_centers(np))
+    centre0 = np.array([(grid.x_min_m + grid.x_max_m) / 2, (grid.y_min_m + grid.y_max_m) / 2])
+    direction = np.asarray(velocity) / np.linalg.norm(velocity)
+    normal = np.array([-direction[1], direction[0]])
+    ages = np.full((2,) + grid.shape, 1e3, np.float32)
+    covered_before = None
+    for k in range(int(round(now_s * 10)) + 1):
+        t = k / 10
+        centre = centre0 + np.asarray(velocity) * t
+        along = (x - centre[0]) * direction[0] + (y - centre[1]) * direction[1]
+        across = (x - centre[0]) * normal[0] + (y - centre[1]) * normal[1]
+        covered = (np.abs(along) <= length_m / 2) & (np.abs(across) <= width_m / 2)
+        if covered_before is not None:
+            ages[0][covered & ~covered_before] = now_s - t
+            ages[1][covered_before & ~covered] = now_s - t
+        covered_before = covered
+    return ages
+
+
+# Measured: median / 90th-percentile error 0.10 / 0.10 m/s along a grid axis, 0.69 / 1.41 on the
+# diagonal (the fronts' cell steps). Not asserted: at 10.4 m/s ((-10, 3)) the median error is 3.3
+# m/s: a front crossing a 1 m block in one 10 Hz scan leaves one event time there (README).
+@pytest.mark.parametrize("velocity, max_median, max_p90", [((7.0, 0.0), 0.5, 0.5), ((0.0, -7.0), 0.5, 0.5), ((4.0, 4.0), 1.0, 2.0)])
+def test_edge_velocity_recovers_the_velocity_of_moving_edges(velocity, max_median, max_p90):
+    """The edge timing of a moving box gives its velocity where its edges passed, in any
+    direction (front, rear and sides have different normals), and nothing where no edge moved."""
+    from dogm_jax.filter import dogm, reference
+    params = FilterParams(grid=GridSpec(-15.0, 15.0, -15.0, 15.0, 0.2), num_particles=2**10, num_birth_particles=2**8)
+    ages = _edge_ages(params, velocity)
+    v, valid = (np.asarray(a) for a in jax.jit(dogm.edge_velocity)(jnp.asarray(ages), params))
+    errors = np.hypot(*(v[valid] - np.asarray(velocity)).T)
+    print(f"velocity {velocity}: {valid.sum()} valid blocks, median error {np.median(errors):.2f} m/s, 90th pct "
+          f"{np.percentile(errors, 90):.2f}")
+    assert valid.sum() >= 4
+    assert np.median(errors) < max_median and np.percentile(errors, 90) < max_p90
+    # Blocks far from every event (3 blocks and more) have no edge velocity.
+    b, hc, wc = dogm.motion_blocks(params)
+    recent = (ages < params.edge_window_s).any(0)
+    near = np.asarray(jax.lax.reduce_window(jnp.asarray(dogm._block_max(recent.astype(np.float32), params)), 0.0,
+                                            jax.lax.max, (5, 5), (1, 1), "SAME")) > 0
+    assert not valid[~near].any()
+    # The NumPy twin computes the same.
+    v_ref, valid_ref = reference.edge_velocity(ages, params)
+    assert np.array_equal(valid_ref, valid)
+    assert np.allclose(v_ref[valid], v[valid], atol=1e-3)
+
+
+def test_the_edge_velocity_changes_only_the_newborn_velocities():
+    """One step from the same state and random numbers, with and without the edge velocity: the
+    masses and the event ages are the same, the newborn particles' velocities are not. (Off, the
+    filter computes what it did before the edge velocity existed: checked bit for bit against
+    that commit's `run` when it was added.)"""
+    from dogm_jax.filter import dogm, draw_step_noise, step_with_noise
+    params = FilterParams(grid=GridSpec(-5.0, 25.0, -10.0, 10.0, 0.2), num_particles=2**12, num_birth_particles=2**10)
+    world = box_world((10.0, 3.0, 0.0, 4.5, 1.9, 1.6, 0.0, -7.0))
+    seq = synthetic.simulate(world, 12, 0.1, jax.random.key(0), LidarSpec(num_rings=16, num_azimuth=720, max_range_m=40.0))
+    state, _ = run(init(params), seq.points[:11], seq.mask[:11], seq.sensor_poses[:11], seq.dts[:11], params, jax.random.key(1))
+    assert np.asarray(dogm.edge_velocity(state.edge_age, params)[1]).any()
+    args = (seq.points[11], seq.mask[11], seq.sensor_poses[11], seq.dts[11])
+    noise = draw_step_noise(jax.random.key(2), params)
+    on, _ = jax.jit(step_with_noise)(state, *args, params, noise)
+    off, _ = jax.jit(step_with_noise)(state, *args, params.replace(edge_velocity=False), noise)
+    for name in ("free", "static", "dynamic", "unknown", "edge_age"):
+        assert np.array_equal(np.asarray(getattr(on, name)), np.asarray(getattr(off, name))), name
+    assert not np.array_equal(np.asarray(on.particles.vy), np.asarray(off.particles.vy))

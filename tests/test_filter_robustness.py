@@ -112,6 +112,8 @@ def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_p
             assert np.abs(h_ours - h_ref).sum() <= 0.04 * params.num_particles, (t, field)
         state = ours
     assert float(np.sum(state.dynamic)) > 1.0  # the comparison covered a state with dynamic mass
+    from dogm_jax.filter.dogm import edge_velocity
+    assert np.asarray(edge_velocity(state.edge_age, params)[1]).any()  # ... and newborns at an edge velocity
 
 
 def test_step_does_not_retrace_across_steps_or_sequences(small_params, simulate_small):

@@ -84,6 +84,7 @@ from dogm_jax.data.schema import (
 from dogm_jax.data.semantics import DetectorConfig
 from dogm_jax.errors import ConfigError
 from dogm_jax.filter import FilterParams, FilterState, init, run
+from dogm_jax.filter import params as filter_params
 from dogm_jax.grid import GridSpec
 from dogm_jax.scene import OBJECT_CLASSES, Scene, SceneSource
 from dogm_jax.sim.scene import SimConfig
@@ -174,7 +175,9 @@ class BuildConfig:
                              f"lateral extent into whole cells ({error}); pick another size") from None
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
+        fields = dataclasses.asdict(self)
+        fields["filter"] = filter_params.stored_fields(fields["filter"])
+        return json.dumps(fields, sort_keys=True, default=str)
 
 
 def config_from_json(data: dict) -> BuildConfig:
@@ -186,6 +189,8 @@ def config_from_json(data: dict) -> BuildConfig:
 def _dataclass_from_json(cls, data: dict):
     # Field types are read off the defaults: nested configs are dataclasses, sequences tuples.
     template = cls()
+    if cls is FilterParams:
+        data = {**filter_params.ABSENT_FIELD_VALUES, **data}
     unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
     if unknown:
         raise ValueError(f"{cls.__name__} has no fields {sorted(unknown)} (a config of another dogm_jax version?)")

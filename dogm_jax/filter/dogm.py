@@ -72,6 +72,7 @@ from dogm_jax.filter.params import FilterParams
 from dogm_jax.filter.sensor import Evidence, SensorDiagnostics, inverse_sensor_model, neighbourhood_min
 
 _TINY = 1e-12
+_NEVER_S = 1e3  # the age of an edge event that never happened (ages are capped here)
 
 
 class Particles(NamedTuple):
@@ -93,6 +94,7 @@ class FilterState(NamedTuple):
     unknown: jax.Array
     particles: Particles
     motion: jax.Array  # (Hc, Wc) recent motion evidence per block of cells, in [0, 1] (see `motion_evidence`)
+    edge_age: jax.Array  # (2, H, W) seconds since occupancy last arrived in (0) / left (1) each cell (see `edge_events`)
 
 
 class StepNoise(NamedTuple):
@@ -150,7 +152,8 @@ def init(params: FilterParams) -> FilterState:
     zeros = jnp.zeros(shape, jnp.float32)
     p = jnp.zeros((params.num_particles,), jnp.float32)
     _, hc, wc = motion_blocks(params)
-    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p), jnp.zeros((hc, wc), jnp.float32))
+    never = jnp.full((2,) + shape, _NEVER_S, jnp.float32)
+    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p), jnp.zeros((hc, wc), jnp.float32), never)
 
 
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
@@ -420,17 +423,122 @@ def local_mean_velocity(particles: Particles, cell, params: FilterParams):
     return sums[..., 1:] / jnp.maximum(mass, _TINY)[..., None], mass
 
 
-def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=None, near_mass=None):
+def edge_events(previous_age, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
+    """``(2, H, W)`` seconds since occupancy last *arrived* in each cell (0) and last *left* it (1).
+
+    An arrival: a return (occupied mass at its maximum) where more than ``edge_event_mass`` of
+    free mass was predicted; a departure: free evidence above ``edge_event_mass`` where that much
+    occupied mass was predicted and no return is within a cell (as in `motion_evidence`: an
+    object's edge seen from a changing angle flickers). Occupancy coming out of unknown space (a
+    shadow edge, a roof coming into view) is neither, so static objects leave no such events.
+    """
+    hit = evidence.occupied >= params.occupied_mass
+    hit_nearby = neighbourhood_min(jnp.where(hit, 0.0, 1.0)) < 0.5
+    mass = params.edge_event_mass
+    arrived = hit & (pred.free > mass)
+    left = ~hit_nearby & (evidence.free > mass) & (pred.static + pred.dynamic > mass)
+    return jnp.where(jnp.stack([arrived, left]), 0.0, jnp.minimum(previous_age + dt, _NEVER_S))
+
+
+def _block_sum(values, params: FilterParams):
+    """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block (see `motion_blocks`)."""
+    b, hc, wc = motion_blocks(params)
+    rows, cols = params.grid.shape
+    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols), (0, 0)))
+    return padded.reshape(hc, b, wc, b, values.shape[-1]).sum(axis=(1, 3))
+
+
+def _edge_gradients(age, params: FilterParams):
+    """Per block, the least-squares plane ``t = a + g . p`` through the times ``t = -age`` of the
+    recent events (younger than ``edge_window_s``) at cell centres ``p``.
+
+    Args:
+      age: ``(H, W)`` seconds since each cell's last event of one kind.
+    Returns:
+      ``(g (Hc, Wc, 2) s/m in the grid frame, weight (Hc, Wc))``: weight = events x R^2 of the
+      fit where the fit is valid (at least ``edge_min_events`` events, two event times, R^2 above
+      ``edge_min_fit``, a front slower than ``max_speed_mps``), else 0.
+    """
+    b, _, _ = motion_blocks(params)
+    res = params.grid.resolution_m
+    # Positions inside the block (metres; grid x falls with the row, y with the column): small
+    # numbers, so the float32 moments lose nothing to cancellation.
+    rows = jnp.arange(params.grid.rows, dtype=jnp.float32)[:, None] % b
+    cols = jnp.arange(params.grid.cols, dtype=jnp.float32)[None, :] % b
+    x = jnp.broadcast_to(-res * rows, age.shape)
+    y = jnp.broadcast_to(-res * cols, age.shape)
+    w = (age < params.edge_window_s).astype(jnp.float32)
+    t = -jnp.minimum(age, params.edge_window_s)
+    sums = _block_sum(jnp.stack([w, w * x, w * y, w * t, w * x * x, w * y * y, w * x * y, w * x * t, w * y * t, w * t * t], -1), params)
+    n = sums[..., 0]
+    m = sums / jnp.maximum(n, 1.0)[..., None]
+    mx, my, mt = m[..., 1], m[..., 2], m[..., 3]
+    # Centred (co)variances; a ridge of a quarter cell^2 keeps a one-cell-wide front solvable.
+    ridge = (0.5 * res) ** 2
+    cxx, cyy, cxy = m[..., 4] - mx * mx + ridge, m[..., 5] - my * my + ridge, m[..., 6] - mx * my
+    cxt, cyt, ctt = m[..., 7] - mx * mt, m[..., 8] - my * mt, m[..., 9] - mt * mt
+    det = cxx * cyy - cxy * cxy
+    gx = (cyy * cxt - cxy * cyt) / det
+    gy = (cxx * cyt - cxy * cxt) / det
+    r2 = (gx * cxt + gy * cyt) / jnp.maximum(ctt, _TINY)
+    # ctt > 0.03^2 s^2: the events span two scan times at least (two 10 Hz scans: 0.05^2).
+    valid = ((n >= params.edge_min_events) & (ctt > 0.03**2) & (r2 > params.edge_min_fit)
+             & (gx * gx + gy * gy > 1.0 / params.max_speed_mps ** 2))
+    return jnp.stack([gx, gy], -1), jnp.where(valid, n * r2, 0.0)
+
+
+def edge_velocity(edge_age, params: FilterParams):
+    """The velocity of the moving edges around each block, from when cells were entered and left.
+
+    A moving object's edge reaches a cell at a time that grows along its motion: the event
+    times form a surface whose gradient ``g`` (per block, `_edge_gradients`) gives the *normal*
+    velocity of the edge, ``v . g = 1``. One edge alone tells only that component (the aperture
+    problem: a car's side sliding along itself is all tangential), but the front and rear ends
+    and the sides of one object have different normals, so the constraints of a block's 3 x 3
+    neighbourhood, arrivals and departures together, are solved for ``v`` by least squares.
+    This is the time-surface flow of event cameras (local plane fits, Benosman et al. 2014)
+    applied to occupancy.
+
+    Args:
+      edge_age: ``(2, H, W)`` from `edge_events`.
+    Returns:
+      ``(velocity (Hc, Wc, 2) m/s, valid (Hc, Wc) bool)``: valid where the constraints weigh at
+      least ``edge_min_events`` and the speed is within (0.5, ``max_speed_mps``) m/s.
+    """
+    moments = 0.0
+    for age in edge_age:
+        g, w = _edge_gradients(age, params)
+        gx, gy = g[..., 0], g[..., 1]
+        moments = moments + jnp.stack([w, w * gx * gx, w * gy * gy, w * gx * gy, w * gx, w * gy], -1)
+    moments = _neighbourhood(moments, jax.lax.add, 0.0)
+    weight = moments[..., 0]
+    m = moments / jnp.maximum(weight, _TINY)[..., None]
+    ridge = 1e-3  # (s/m)^2: solvable where all constraints share one normal (then v is the normal flow)
+    a, d, c = m[..., 1] + ridge, m[..., 2] + ridge, m[..., 3]
+    det = a * d - c * c
+    vx = (d * m[..., 4] - c * m[..., 5]) / det
+    vy = (a * m[..., 5] - c * m[..., 4]) / det
+    speed = jnp.hypot(vx, vy)
+    valid = (weight >= params.edge_min_events) & (speed > 0.5) & (speed < params.max_speed_mps)
+    return jnp.stack([vx, vy], -1), valid
+
+
+def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=None, near_mass=None,
+          edge_velocity_blocks=None, edge_valid=None):
     """Newborn particles carrying the newborn dynamic mass.
 
     Every other newborn particle (odd indices) is born near the velocity of the dynamic mass
     around its cell (``near_velocity``, with ``informed_birth_std_mps``) where there is such mass:
-    a vehicle's new surface moves with the rest of it. The others draw from the broad prior,
-    so a new object, or a change of speed, is still found.
+    a vehicle's new surface moves with the rest of it; the others draw from the broad prior, so a
+    new object, or a change of speed, is still found. Where the edge velocity of the newborn's
+    block is valid (`edge_velocity`) every newborn is born near it instead (same std): it is a
+    measurement of the speed the new surface moves at, which the local mean, lagging behind a
+    car's front as it comes into view, is not.
 
     Args:
       dynamic_birth: ``(H, W)`` newborn dynamic mass.
       near_velocity, near_mass: `local_mean_velocity` of the persistent particles, per block (or None).
+      edge_velocity_blocks, edge_valid: `edge_velocity` (or None).
     Returns:
       ``(Particles (N_b,), placed (H, W) bool)``: ``placed`` marks the cells whose birth mass
       the newborn particles carry exactly (cells that drew at least one particle).
@@ -451,6 +559,11 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
         informed = (jnp.arange(cell.shape[0]) % 2 == 1) & (near_mass.reshape(-1)[block] > params.informed_birth_min_mass)
         v_near = near_velocity.reshape(-1, 2)[block] + noise.birth_velocity * params.informed_birth_std_mps
         v = jnp.where(informed[:, None], v_near, v)
+    if edge_velocity_blocks is not None:
+        block = block_index(cell, params)
+        from_edges = edge_valid.reshape(-1)[block]
+        v_edge = edge_velocity_blocks.reshape(-1, 2)[block] + noise.birth_velocity * params.informed_birth_std_mps
+        v = jnp.where(from_edges[:, None], v_edge, v)
     speed = jnp.hypot(v[:, 0], v[:, 1])
     v = v * jnp.minimum(1.0, params.max_speed_mps / jnp.maximum(speed, _TINY))[:, None]
     placed = (per_cell.reshape(grid.shape) > 0) & (total > 0)
@@ -494,8 +607,10 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     persistent = pred.particles._replace(
         weight=pred.particles.weight * post.particle_factor.reshape(-1)[pred.cell]
     )
+    edge_age = edge_events(state.edge_age, pred, evidence, dt, params)
+    v_edge, edge_valid = edge_velocity(edge_age, params) if params.edge_velocity else (None, None)
     near_velocity, near_mass = local_mean_velocity(persistent, pred.cell, params)
-    newborn, placed = birth(post.dynamic_birth, noise, params, near_velocity, near_mass)
+    newborn, placed = birth(post.dynamic_birth, noise, params, near_velocity, near_mass, v_edge, edge_valid)
     placed_birth = jnp.where(placed, post.dynamic_birth, 0.0)
     unplaced_birth = post.dynamic_birth - placed_birth
     dynamic = jnp.clip(post.dynamic_persistent + placed_birth, 0.0, 1.0)
@@ -505,7 +620,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
 
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), persistent, newborn)
     particles = resample(both, params.num_particles, noise.resample_u0)
-    new_state = FilterState(free, static, dynamic, unknown, particles, motion)
+    new_state = FilterState(free, static, dynamic, unknown, particles, motion, edge_age)
     diagnostics = StepDiagnostics(
         sensor=sensor_diag,
         dt_invalid=dt_invalid,
@@ -620,7 +735,7 @@ def _forecast(state: FilterState, params: FilterParams, key, dt: float, num_step
         pred = predict(carry, jnp.float32(dt), noise, params)
         # Particle weights capped as the cell's D (what `update` does with a vacuous measurement).
         particles = pred.particles._replace(weight=pred.particles.weight * pred.cap.reshape(-1)[pred.cell])
-        new = FilterState(pred.free, pred.static, pred.dynamic, pred.unknown, particles, carry.motion)
+        new = FilterState(pred.free, pred.static, pred.dynamic, pred.unknown, particles, carry.motion, carry.edge_age)
         return new, dogm_image(new)
 
     return jax.lax.scan(body, state, jax.random.split(key, num_steps))[1]

@@ -15,7 +15,8 @@ from dogm_jax.checks import check_fields, flag, instance_of, integer, number
 from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
-_STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m")
+_STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
+                  "edge_velocity")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +71,17 @@ class FilterParams:
         vehicle does not count.
       birth_probability: p_B of the particle DOGM (Nuss et al.): the share of new dynamic mass
         that persistent particles in a cell leave to newborn ones, in (0, 1).
+
+    Edge velocity (the timing of moving edges as a velocity measurement; see `dogm.edge_velocity`):
+      edge_velocity (static): use it (True, the default) or not (False: the filter before it,
+        which the medium study's committed datasets were built with).
+      edge_event_mass: an arrival is a return where more than this free mass was predicted; a
+        departure, free evidence above it where this much occupied mass was predicted, in (0, 1).
+      edge_window_s: events younger than this enter the edge fits (> 0).
+      edge_min_events: events a block's fit needs, and the weight of the constraints around a
+        block that makes its edge velocity valid (> 0).
+      edge_min_fit: R^2 a block's plane fit of the event times needs, in [0, 1). Newborn
+        particles where the edge velocity is valid are born at it (``informed_birth_std_mps``).
     """
 
     grid: GridSpec = dataclasses.field(default_factory=GridSpec.paper)
@@ -103,6 +115,11 @@ class FilterParams:
     vacancy_check: float = 1.0
     vacancy_threshold: float = 0.5
     birth_probability: float = 0.02
+    edge_velocity: bool = True
+    edge_event_mass: float = 0.3
+    edge_window_s: float = 0.6
+    edge_min_events: float = 3.0
+    edge_min_fit: float = 0.5
 
     def __post_init__(self):
         # Data fields become tracers inside jit / vmap: they are checked when they hold plain values.
@@ -118,6 +135,8 @@ class FilterParams:
             "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
+            "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
+            "edge_min_fit": number(0, 1, hi_open=True),
         }, skip_unless_concrete=tuple(f.name for f in dataclasses.fields(self) if f.name not in _STATIC_FIELDS))
         if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
             if self.min_range_m >= self.max_range_m:
@@ -138,6 +157,22 @@ class FilterParams:
     def replace(self, **changes) -> "FilterParams":
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+
+EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_events", "edge_min_fit")
+# What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
+# configs from before the edge velocity existed ran the filter without it.
+ABSENT_FIELD_VALUES = {"edge_velocity": False}
+
+
+def stored_fields(fields: dict) -> dict:
+    """The fields of a `FilterParams` (as ``dataclasses.asdict``) that a stored config keeps:
+    without the edge velocity its parameters change nothing and are left out, so a dataset or a
+    run of the filter without it has the config (and the digests) of one from before it existed.
+    `ABSENT_FIELD_VALUES` reads such a config back."""
+    if fields.get("edge_velocity", True):
+        return fields
+    return {name: value for name, value in fields.items() if name not in EDGE_FIELDS}
 
 
 def _is_concrete_number(value) -> bool:

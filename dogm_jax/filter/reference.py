@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from dogm_jax.filter import sensor
-from dogm_jax.filter.dogm import FilterState, Particles, StepNoise, block_index, motion_blocks
+from dogm_jax.filter.dogm import _NEVER_S, FilterState, Particles, StepNoise, block_index, motion_blocks
 from dogm_jax.filter.params import FilterParams
 
 f32 = np.float32
@@ -84,6 +84,50 @@ def _window(values, radius, reduce):
     return reduce(windows, axis=(-2, -1)).astype(values.dtype)
 
 
+def _block_sum(values, params: FilterParams):
+    """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block."""
+    b, hc, wc = motion_blocks(params)
+    rows, cols = params.grid.shape
+    padded = np.pad(values, ((0, hc * b - rows), (0, wc * b - cols), (0, 0)))
+    return padded.reshape(hc, b, wc, b, values.shape[-1]).sum(axis=(1, 3), dtype=f32)
+
+
+def edge_velocity(edge_age, params: FilterParams):
+    """``(velocity (Hc, Wc, 2), valid (Hc, Wc))`` from the event ages ``(2, H, W)``: per block a plane
+    fit of the event times, then the normal-flow constraints ``v . g = 1`` of a block's 3 x 3
+    neighbourhood solved by least squares (see `dogm.edge_velocity`)."""
+    b, _, _ = motion_blocks(params)
+    res = f32(params.grid.resolution_m)
+    x = np.broadcast_to(-res * (np.arange(params.grid.rows, dtype=f32)[:, None] % b), params.grid.shape)
+    y = np.broadcast_to(-res * (np.arange(params.grid.cols, dtype=f32)[None, :] % b), params.grid.shape)
+    constraints = 0
+    for age in edge_age:
+        w = (age < f32(params.edge_window_s)).astype(f32)
+        t = -np.minimum(age, f32(params.edge_window_s))
+        sums = _block_sum(np.stack([w, w * x, w * y, w * t, w * x * x, w * y * y, w * x * y, w * x * t, w * y * t, w * t * t], -1), params)
+        n = sums[..., 0]
+        mx, my, mt, mxx, myy, mxy, mxt, myt, mtt = np.moveaxis(sums[..., 1:] / np.maximum(n, f32(1))[..., None], -1, 0)
+        ridge = f32(0.5) * res * f32(0.5) * res
+        cxx, cyy, cxy = mxx - mx * mx + ridge, myy - my * my + ridge, mxy - mx * my
+        cxt, cyt, ctt = mxt - mx * mt, myt - my * mt, mtt - mt * mt
+        det = cxx * cyy - cxy * cxy
+        gx, gy = (cyy * cxt - cxy * cyt) / det, (cxx * cyt - cxy * cxt) / det
+        r2 = (gx * cxt + gy * cyt) / np.maximum(ctt, f32(1e-12))
+        valid = ((n >= params.edge_min_events) & (ctt > f32(0.03) ** 2) & (r2 > params.edge_min_fit)
+                 & (gx * gx + gy * gy > f32(1.0 / params.max_speed_mps ** 2)))
+        wb = np.where(valid, n * r2, f32(0))
+        constraints = constraints + np.stack([wb, wb * gx * gx, wb * gy * gy, wb * gx * gy, wb * gx, wb * gy], -1)
+    constraints = _window(constraints.astype(f32), 1, np.sum)
+    weight = constraints[..., 0]
+    _, a, d, c, bx, by = np.moveaxis(constraints / np.maximum(weight, f32(1e-12))[..., None], -1, 0)
+    a, d = a + f32(1e-3), d + f32(1e-3)
+    det = a * d - c * c
+    vx, vy = (d * bx - c * by) / det, (a * by - c * bx) / det
+    speed = np.hypot(vx, vy)
+    valid = (weight >= params.edge_min_events) & (speed > 0.5) & (speed < params.max_speed_mps)
+    return np.stack([vx, vy], -1).astype(f32), valid
+
+
 def systematic_indices(weights, num_samples, u0):
     """Item j is copied ``count_j`` times, ``count_j = #{k : (k + u0) / n in [c_{j-1}, c_j)}``."""
     cumulative = np.cumsum(np.asarray(weights, f32), dtype=f32)
@@ -152,6 +196,12 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     now = np.clip((_window(padded.reshape(hc, b, wc, b).max(axis=(1, 3)), 1, np.max) - low) / (high - low), 0, 1)
     motion = np.maximum(state.motion * np.exp(-dt / f32(params.motion_memory_s)), now).astype(f32)
 
+    # --- edge events (arrivals in predicted free space, departures from predicted occupancy) ---
+    mass = f32(params.edge_event_mass)
+    arrived = hit & (free > mass)
+    left = ~hit_nearby & (m_free > mass) & (static + dynamic > mass)
+    edge_age = np.where(np.stack([arrived, left]), f32(0), np.minimum(state.edge_age + dt, f32(_NEVER_S))).astype(f32)
+
     # --- update ---
     beta0, gamma = f32(params.unknown_birth_dynamic_fraction), f32(params.appearance_dynamic_fraction)
     beta = beta0 + (gamma - beta0) * np.repeat(np.repeat(motion, b, 0), b, 1)[: grid.rows, : grid.cols]
@@ -166,9 +216,10 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     dynamic_persistent = dynamic * confirmed + dynamic * explained_per_mass
     dynamic_birth = new_dynamic - dynamic * explained_per_mass
     persistent_weight = weight * (cap * (confirmed + explained_per_mass)).reshape(-1)[cell]
+    block = block_index(cell, params)
+    v_edge, edge_valid = edge_velocity(edge_age, params) if params.edge_velocity else (None, None)
 
     # --- local velocity of the persistent particles (informed birth) ---
-    block = block_index(cell, params)
     sums = np.stack([np.bincount(block, weights=w, minlength=hc * wc) for w in
                      (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0))], -1)
     sums = _window(sums.astype(f32).reshape(hc, wc, 3), 1, np.sum)
@@ -189,6 +240,10 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     informed = (np.arange(len(born_cell)) % 2 == 1) & (near_mass.reshape(-1)[born_block] > params.informed_birth_min_mass)
     v_near = near_velocity.reshape(-1, 2)[born_block] + noise.birth_velocity * f32(params.informed_birth_std_mps)
     v = np.where(informed[:, None], v_near, v)
+    if params.edge_velocity:
+        from_edges = edge_valid.reshape(-1)[born_block]
+        v_from_edges = v_edge.reshape(-1, 2)[born_block] + noise.birth_velocity * f32(params.informed_birth_std_mps)
+        v = np.where(from_edges[:, None], v_from_edges, v)
     speed = np.hypot(v[:, 0], v[:, 1])
     v = v * np.minimum(f32(1), f32(params.max_speed_mps) / np.maximum(speed, f32(1e-12)))[:, None]
     placed = (per_cell.reshape(grid.shape) > 0) & (total_birth > 0)
@@ -210,5 +265,5 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
         np.full(n, all_w.sum(dtype=f32) / f32(n), f32),
     )
     return FilterState(
-        post_free.astype(f32), new_static.astype(f32), new_dynamic.astype(f32), new_unknown.astype(f32), particles, motion
+        post_free.astype(f32), new_static.astype(f32), new_dynamic.astype(f32), new_unknown.astype(f32), particles, motion, edge_age
     )
