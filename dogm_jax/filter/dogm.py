@@ -44,6 +44,16 @@ which is born near the mean velocity of the dynamic mass around its cell). Birth
 that drew no newborn particle (too small to sample) goes to S and is counted. Finally the N + N_b
 particles are resampled systematically back to N equal-weight particles.
 
+Edge velocity (`edge_events`, `edge_velocity`): the newborn mass sits where a moving object's
+surface is new, at its leading end, where no particle knows the speed yet; born from the broad
+prior, its slow particles survived inside the body (measured occupied whatever their speed)
+and the estimate lagged by about L / (2 t) for a car of length L seen for t seconds. So each cell
+remembers when occupancy last arrived in it out of predicted free space and when it last left it;
+the times of these events form a surface whose gradient, fitted per block, is the inverse normal
+velocity of the edge that passed (``v . g = 1``); the constraints of a block's neighbourhood
+(front, rear and sides have different normals) are solved for ``v``, and newborn particles where
+that is valid are born near it. Occupancy out of unknown space (shadows, roofs) makes no events.
+
 Where the choices come from: the four states, static mass without particles and birth out of
 unknown space follow CMCDOT (Rummelhard et al. 2015); the persistent/newborn split with p_B, the
 Dempster-Shafer combination and the multiplicative particle reweighting follow Nuss et al. (2018),
@@ -51,7 +61,10 @@ who classify static/dynamic afterwards from the particles' velocities instead; t
 test cannot tell a shadow edge from a car (both move consistently), so the split here is decided
 by conflict with observed free space, as in the evidential grids of Steyer et al. (2018), where
 only cells seen free before count as evidence of motion. The vacancy check and the motion
-neighbourhood are this implementation's own.
+neighbourhood are this implementation's own; so is the edge velocity, which borrows the
+time-surface flow of event cameras (Benosman et al. 2014, local plane fits of event times) and
+gives the births the kind of velocity information that a radar's Doppler gives a particle DOGM
+with such a sensor.
 
 Everything is static-shaped: `jit`, `vmap` (batches of sequences) and `lax.scan` (time, in `run`)
 apply without retracing. Randomness is explicit: `draw_step_noise` draws every random number a
@@ -440,14 +453,6 @@ def edge_events(previous_age, pred: Prediction, evidence: Evidence, dt, params: 
     return jnp.where(jnp.stack([arrived, left]), 0.0, jnp.minimum(previous_age + dt, _NEVER_S))
 
 
-def _block_sum(values, params: FilterParams):
-    """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block (see `motion_blocks`)."""
-    b, hc, wc = motion_blocks(params)
-    rows, cols = params.grid.shape
-    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols), (0, 0)))
-    return padded.reshape(hc, b, wc, b, values.shape[-1]).sum(axis=(1, 3))
-
-
 def _edge_gradients(age, params: FilterParams):
     """Per block, the least-squares plane ``t = a + g . p`` through the times ``t = -age`` of the
     recent events (younger than ``edge_window_s``) at cell centres ``p``.
@@ -459,17 +464,23 @@ def _edge_gradients(age, params: FilterParams):
       fit where the fit is valid (at least ``edge_min_events`` events, two event times, R^2 above
       ``edge_min_fit``, a front slower than ``max_speed_mps``), else 0.
     """
-    b, _, _ = motion_blocks(params)
+    b, hc, wc = motion_blocks(params)
+    rows, cols = params.grid.shape
     res = params.grid.resolution_m
-    # Positions inside the block (metres; grid x falls with the row, y with the column): small
-    # numbers, so the float32 moments lose nothing to cancellation.
-    rows = jnp.arange(params.grid.rows, dtype=jnp.float32)[:, None] % b
-    cols = jnp.arange(params.grid.cols, dtype=jnp.float32)[None, :] % b
-    x = jnp.broadcast_to(-res * rows, age.shape)
-    y = jnp.broadcast_to(-res * cols, age.shape)
-    w = (age < params.edge_window_s).astype(jnp.float32)
-    t = -jnp.minimum(age, params.edge_window_s)
-    sums = _block_sum(jnp.stack([w, w * x, w * y, w * t, w * x * x, w * y * y, w * x * y, w * x * t, w * y * t, w * t * t], -1), params)
+    recent = age < params.edge_window_s
+    t = jnp.where(recent, -age, 0.0)  # event times relative to now (s)
+    per_cell = jnp.stack([recent.astype(jnp.float32), t, t * t])  # (3, H, W)
+    blocks = jnp.pad(per_cell, ((0, 0), (0, hc * b - rows), (0, wc * b - cols))).reshape(3, hc, b, wc, b)
+    # The moments sum w t^k x^p y^q over a block separate in x and y: one contraction with the
+    # vectors (1, x, x^2) and (1, y, y^2) of the positions inside a block gives them all from
+    # three per-cell arrays (ten per-cell products cost about three times as much time here). Positions
+    # inside the block (metres; grid x falls with the row, y with the column) are small numbers,
+    # so the float32 moments lose nothing to cancellation.
+    offsets = -res * jnp.arange(b, dtype=jnp.float32)
+    powers = jnp.stack([jnp.ones_like(offsets), offsets, offsets * offsets])  # (3, b)
+    m3 = jnp.einsum("khiwj,pi,qj->hwkpq", blocks, powers, powers)  # (Hc, Wc, t^k, x^p, y^q)
+    sums = jnp.stack([m3[..., 0, 0, 0], m3[..., 0, 1, 0], m3[..., 0, 0, 1], m3[..., 1, 0, 0], m3[..., 0, 2, 0],
+                      m3[..., 0, 0, 2], m3[..., 0, 1, 1], m3[..., 1, 1, 0], m3[..., 1, 0, 1], m3[..., 2, 0, 0]], -1)
     n = sums[..., 0]
     m = sums / jnp.maximum(n, 1.0)[..., None]
     mx, my, mt = m[..., 1], m[..., 2], m[..., 3]
