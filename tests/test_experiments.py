@@ -150,7 +150,9 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     # The demo's: the quick experiment on five times the training scenes, every learned method mirrored.
     demo_setup = common.load_setup(str(demo.DEMO_CONFIG))
     assert demo_setup.config_path == str(demo.DEMO_CONFIG)
-    assert demo_setup.base.data == dataclasses.replace(setup.base.data, name="demo", num_train_scenes=120)
+    # (the filter without the edge velocity: the README's demo figures were measured so)
+    assert demo_setup.base.data == dataclasses.replace(setup.base.data, name="demo", num_train_scenes=120,
+                                                       filter=setup.base.data.filter.replace(edge_velocity=False))
     assert demo_setup.base.train == dataclasses.replace(setup.base.train, augment_mirror=True, max_seconds=None)
     assert demo_setup.base.model == setup.base.model and demo_setup.ogm_model("predrnn") == setup.ogm_model("predrnn")
     assert common.experiment_parser("x", "", default_config=demo.DEMO_CONFIG).parse_args([]).config == str(demo.DEMO_CONFIG)
