@@ -9,6 +9,7 @@ reported separately. Milliseconds are per grid update (a batch of 8 counts 8 upd
 
     python -m benchmarks.filter_throughput            # full table (a few minutes on 2 cores)
     python -m benchmarks.filter_throughput --quick    # 2^16 and 2^18, batch 1 only
+    python -m benchmarks.filter_throughput --log2-particles 18 --batches 1 --edge-velocity on off  # its cost
 """
 
 from __future__ import annotations
@@ -83,6 +84,8 @@ def main():
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--numpy-repeats", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="2^16 and 2^18 at batch 1, fewer repeats")
+    parser.add_argument("--edge-velocity", nargs="+", choices=["on", "off"], default=["on"],
+                        help="FilterParams.edge_velocity of the rows (both: the cost of the edge velocity, measured in one run)")
     args = parser.parse_args()
     if args.quick:
         args.log2_particles, args.batches, args.repeats, args.numpy_repeats = [16, 18], [1], 5, 3
@@ -92,15 +95,16 @@ def main():
     print(f"# DOGM filter throughput: 600x600 grid at 0.1 m, {beams} beams/scan "
           f"(~{int(seq.mask.mean() * beams)} returns), jax {jax.__version__} on {jax.devices()[0].platform}, "
           f"{platform.processor() or platform.machine()}, python {platform.python_version()}")
-    print("| particles | newborn | batch | JAX ms/update | compile s | NumPy ms/update | NumPy / JAX |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("| particles | newborn | batch | edge velocity | JAX ms/update | compile s | NumPy ms/update | NumPy / JAX |")
+    print("|---:|---:|---:|---|---:|---:|---:|---:|")
     for log2 in args.log2_particles:
         n = 2**log2
-        params = FilterParams(num_particles=n, num_birth_particles=n // 8)
         for batch in args.batches:
-            jax_ms, compile_s, numpy_ms = bench_config(params, seq, batch, args.repeats, args.numpy_repeats)
-            print(f"| 2^{log2} | 2^{log2 - 3} | {batch} | {jax_ms:.1f} | {compile_s:.1f} | {numpy_ms:.0f} | "
-                  f"{numpy_ms / jax_ms:.1f}x |", flush=True)
+            for edge in args.edge_velocity:
+                params = FilterParams(num_particles=n, num_birth_particles=n // 8, edge_velocity=edge == "on")
+                jax_ms, compile_s, numpy_ms = bench_config(params, seq, batch, args.repeats, args.numpy_repeats)
+                print(f"| 2^{log2} | 2^{log2 - 3} | {batch} | {edge} | {jax_ms:.1f} | {compile_s:.1f} | {numpy_ms:.0f} | "
+                      f"{numpy_ms / jax_ms:.1f}x |", flush=True)
 
 
 if __name__ == "__main__":
