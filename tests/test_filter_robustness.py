@@ -91,6 +91,11 @@ def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_p
     params = small_params
     seq = simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0), (15.0, -6.0, 0.0, 10.0, 0.5, 3.0, 0.0, 0.0)), 8)
     jit_step = jax.jit(step_with_noise)
+    from dogm_jax.filter.dogm import block_index, edge_velocity
+
+    def cell_of(particles):
+        return params.grid.flat_index(jnp.stack([jnp.asarray(particles.x), jnp.asarray(particles.y)], -1))[0]
+
     state = init(params)
     for t in range(8):
         noise = draw_step_noise(jax.random.key(100 + t), params)
@@ -106,13 +111,19 @@ def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_p
         # weights differ by ~1e-6 between XLA's (tree) and NumPy's (sequential) cumsum, against a
         # sample spacing of 1/N = 6e-5: a few percent of the N copies may move (1 copy = 2 units
         # of histogram L1 distance at most).
+        # The edge velocity's validity is a threshold on float32 sums too, and it has exact ties (two
+        # equal rows of events fit with R^2 = 0.5 against the ridge, the default edge_min_fit), which
+        # XLA and NumPy (and jax versions) break either way: where a block's validity differs, its
+        # newborns take other velocities, so the particles in such blocks may differ as well.
+        assert np.array_equal(np.asarray(ours.edge_age), oracle.edge_age), t
+        flipped = np.asarray(edge_velocity(ours.edge_age, params)[1]) != reference.edge_velocity(oracle.edge_age, params)[1]
+        in_flipped = max(int(flipped.reshape(-1)[np.asarray(block_index(cell_of(p), params))].sum()) for p in (ours.particles, oracle.particles))
         for field, edges in (("vx", np.linspace(-30, 30, 61)), ("x", np.linspace(-5, 25, 61))):
             h_ours = np.histogram(np.asarray(getattr(ours.particles, field)), edges)[0]
             h_ref = np.histogram(getattr(oracle.particles, field), edges)[0]
-            assert np.abs(h_ours - h_ref).sum() <= 0.04 * params.num_particles, (t, field)
+            assert np.abs(h_ours - h_ref).sum() <= 0.04 * params.num_particles + 2 * in_flipped, (t, field)
         state = ours
     assert float(np.sum(state.dynamic)) > 1.0  # the comparison covered a state with dynamic mass
-    from dogm_jax.filter.dogm import edge_velocity
     assert np.asarray(edge_velocity(state.edge_age, params)[1]).any()  # ... and newborns at an edge velocity
 
 
