@@ -325,6 +325,13 @@ def blocks_to_cells(blocks, params: FilterParams):
     return jnp.repeat(jnp.repeat(blocks, b, axis=0), b, axis=1)[:rows, :cols]
 
 
+def returns(evidence: Evidence, params: FilterParams):
+    """``(hit, hit_nearby)`` ``(H, W)`` bool: cells with a return in them (occupied mass at its
+    maximum) and cells within one cell of such a return (the 3 x 3 neighbourhood)."""
+    hit = evidence.occupied >= params.occupied_mass
+    return hit, neighbourhood_min(jnp.where(hit, 0.0, 1.0)) < 0.5
+
+
 def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
     """``(Hc, Wc)`` in [0, 1] (blocks, see `motion_blocks`): has something moved nearby lately?
 
@@ -343,8 +350,7 @@ def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, p
     # Departures count only where no return is within a cell: an object seen from a changing
     # angle (the ego driving past it) has its edge cells called free now and then, while the
     # object is still there beside them; a vehicle that left is a cell or more away by now.
-    hit = evidence.occupied >= params.occupied_mass
-    hit_nearby = neighbourhood_min(jnp.where(hit, 0.0, 1.0)) < 0.5
+    hit, hit_nearby = returns(evidence, params)
     conflict = (jnp.where(hit_nearby, 0.0, pred.static * evidence.free)
                 + jnp.where(hit, pred.free * evidence.occupied, 0.0))
     near = _neighbourhood(_block_max(conflict, params), jax.lax.max, -jnp.inf)
@@ -445,8 +451,7 @@ def edge_events(previous_age, pred: Prediction, evidence: Evidence, dt, params: 
     object's edge seen from a changing angle flickers). Occupancy coming out of unknown space (a
     shadow edge, a roof coming into view) is neither, so static objects leave no such events.
     """
-    hit = evidence.occupied >= params.occupied_mass
-    hit_nearby = neighbourhood_min(jnp.where(hit, 0.0, 1.0)) < 0.5
+    hit, hit_nearby = returns(evidence, params)
     mass = params.edge_event_mass
     arrived = hit & (pred.free > mass)
     left = ~hit_nearby & (evidence.free > mass) & (pred.static + pred.dynamic > mass)
@@ -565,13 +570,12 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
     x = center[:, 0] + (0.5 - noise.birth_offset[:, 0]) * grid.resolution_m
     y = center[:, 1] + (0.5 - noise.birth_offset[:, 1]) * grid.resolution_m
     v = noise.birth_velocity * params.birth_velocity_std_mps
+    block = block_index(cell, params)
     if near_velocity is not None:
-        block = block_index(cell, params)
         informed = (jnp.arange(cell.shape[0]) % 2 == 1) & (near_mass.reshape(-1)[block] > params.informed_birth_min_mass)
         v_near = near_velocity.reshape(-1, 2)[block] + noise.birth_velocity * params.informed_birth_std_mps
         v = jnp.where(informed[:, None], v_near, v)
     if edge_velocity_blocks is not None:
-        block = block_index(cell, params)
         from_edges = edge_valid.reshape(-1)[block]
         v_edge = edge_velocity_blocks.reshape(-1, 2)[block] + noise.birth_velocity * params.informed_birth_std_mps
         v = jnp.where(from_edges[:, None], v_edge, v)
