@@ -203,3 +203,41 @@ def test_masks_must_be_bool_per_point_and_poses_rigid():
                        ("projective last row", jnp.eye(4).at[3, 0].set(0.1))):
         _, diag = step(state, points, jnp.ones(50, bool), pose, 0.1, params, key)
         assert int(diag.sensor.pose_invalid) == 1 and int(diag.sensor.points_used) == 0, name
+
+
+def _hlo_fusions_with(op: str, fn, *args) -> int:
+    """How many fused computations of ``fn``'s compiled HLO contain both ``op`` and a gather."""
+    import re
+
+    hlo = jax.jit(fn).lower(*args).compile().as_text()
+    bodies = re.findall(r"^%\S+ \(.*?^}", hlo, re.MULTILINE | re.DOTALL)
+    return sum(1 for body in bodies if f" {op}(" in body and " gather(" in body)
+
+
+def test_materialise_returns_its_input_and_keeps_per_cell_work_out_of_per_particle_gathers():
+    from dogm_jax.filter import fusion
+
+    values = jnp.array([[jnp.nan, -2.0, 0.0, -0.0], [jnp.inf, -jnp.inf, 1.2e-38, -7.25]], jnp.float32)
+    for out in (jax.jit(fusion.materialise)(values), jax.vmap(fusion.materialise)(values)):
+        np.testing.assert_array_equal(np.asarray(out).view(np.uint32), np.asarray(values).view(np.uint32))  # bit for bit
+    with pytest.raises(TypeError, match="floating-point"):
+        fusion.materialise(jnp.arange(3))
+
+    # The reason it exists: a per-cell expression gathered per particle. Fused into the gather,
+    # the expression (here: its sines) is evaluated once per particle; materialised, once per
+    # cell. At the paper grid's sizes (compiled only): XLA does fuse small reductions into gathers.
+    cells = jnp.zeros((600, 600), jnp.float32)
+    index = jnp.zeros((2**18,), jnp.int32)
+    per_cell = lambda g: jnp.sin(3.0 * g) * jnp.sin(5.0 * g) + g
+    gathered = lambda g, i: per_cell(g).reshape(-1)[i]
+    materialised = lambda g, i: fusion.materialise(per_cell(g)).reshape(-1)[i]
+    batched = jax.vmap(materialised)
+    fused = _hlo_fusions_with("sine", gathered, cells, index)
+    kept_apart = _hlo_fusions_with("sine", materialised, cells, index)
+    kept_apart_batched = _hlo_fusions_with("sine", batched, jnp.stack([cells, cells]), jnp.stack([index, index]))
+    print(f"fusions holding the sines and the gather: {fused} plain, {kept_apart} materialised, "
+          f"{kept_apart_batched} materialised under vmap")
+    assert fused >= 1, "XLA no longer fuses producers into gathers: fusion.materialise may be unnecessary"
+    assert kept_apart == 0 and kept_apart_batched == 0
+    np.testing.assert_array_equal(np.asarray(jax.jit(materialised)(cells + 0.5, index)),
+                                  np.asarray(jax.jit(gathered)(cells + 0.5, index)))

@@ -81,6 +81,7 @@ import jax
 import jax.numpy as jnp
 
 from dogm_jax.checks import check_shape
+from dogm_jax.filter import fusion
 from dogm_jax.filter.params import FilterParams
 from dogm_jax.filter.sensor import Evidence, SensorDiagnostics, inverse_sensor_model, neighbourhood_min
 
@@ -229,10 +230,9 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
     # Mid-point integration: the velocity noise is an acceleration over the step.
     x = p.x + 0.5 * (p.vx + vx) * dt + sig_p * noise.position[:, 0]
     y = p.y + 0.5 * (p.vy + vy) * dt + sig_p * noise.position[:, 1]
-    # Materialise the moved particles once. Without the barrier XLA fuses the noise transform
-    # (erf_inv of the random bits) into each of the many consumers of x, y, vx, vy and computes
-    # it over and over (measured on CPU: 55 ms per step instead of ~30 ms).
-    x, y, vx, vy = jax.lax.optimization_barrier((x, y, vx, vy))
+    # Materialise the moved particles once: XLA would fuse the noise transform into each of the
+    # many consumers of x, y, vx, vy and compute it over and over (`fusion`).
+    x, y, vx, vy = fusion.materialise(jnp.stack([x, y, vx, vy]))
     live = p.weight > 0
     finite = jnp.isfinite(x) & jnp.isfinite(y) & jnp.isfinite(vx) & jnp.isfinite(vy)
     cell, inside = grid.flat_index(jnp.stack([jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)], -1))
@@ -252,7 +252,7 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
         source_cell, _ = grid.flat_index(jnp.stack([p.x, p.y], -1))
         arrived = jnp.minimum(jax.ops.segment_sum(weight, cell, grid.num_cells).reshape(grid.shape), 1.0)
         contradiction = params.vacancy_check * occupied_evidence * _clear_vacancy(previous_dynamic, arrived, params)
-        weight = weight * (1.0 - contradiction.reshape(-1)[source_cell])
+        weight = weight * (1.0 - fusion.materialise(contradiction).reshape(-1)[source_cell])
     moved = Particles(
         x=jnp.where(alive, x, zero),
         y=jnp.where(alive, y, zero),
@@ -591,7 +591,7 @@ def resample(particles: Particles, num_particles: int, u0) -> Particles:
     total = jnp.sum(particles.weight)
     # One row gather from a materialised (M, 4) array: gathering the four fields separately
     # made XLA fuse (and recompute) their producers into each gather, ~5 ms each at 2^18.
-    stacked = jax.lax.optimization_barrier(jnp.stack([particles.x, particles.y, particles.vx, particles.vy], 1))
+    stacked = fusion.materialise(jnp.stack([particles.x, particles.y, particles.vx, particles.vy], 1))
     drawn = stacked[idx]
     weight = jnp.full((num_particles,), total / num_particles, jnp.float32)
     return Particles(drawn[:, 0], drawn[:, 1], drawn[:, 2], drawn[:, 3], weight)
@@ -619,15 +619,18 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     motion = motion_evidence(state.motion, pred, evidence, dt, params)
     post = update(pred, evidence, motion, params)
 
+    # The per-cell results that particles gather are materialised: fused into the gathers they
+    # would be recomputed per particle (`fusion`).
     persistent = pred.particles._replace(
-        weight=pred.particles.weight * post.particle_factor.reshape(-1)[pred.cell]
+        weight=pred.particles.weight * fusion.materialise(post.particle_factor).reshape(-1)[pred.cell]
     )
+    dynamic_birth = fusion.materialise(post.dynamic_birth)
     edge_age = edge_events(state.edge_age, pred, evidence, dt, params)
     v_edge, edge_valid = edge_velocity(edge_age, params) if params.edge_velocity else (None, None)
     near_velocity, near_mass = local_mean_velocity(persistent, pred.cell, params)
-    newborn, placed = birth(post.dynamic_birth, noise, params, near_velocity, near_mass, v_edge, edge_valid)
-    placed_birth = jnp.where(placed, post.dynamic_birth, 0.0)
-    unplaced_birth = post.dynamic_birth - placed_birth
+    newborn, placed = birth(dynamic_birth, noise, params, near_velocity, near_mass, v_edge, edge_valid)
+    placed_birth = jnp.where(placed, dynamic_birth, 0.0)
+    unplaced_birth = dynamic_birth - placed_birth
     dynamic = jnp.clip(post.dynamic_persistent + placed_birth, 0.0, 1.0)
     static = post.static + unplaced_birth
     free = post.free

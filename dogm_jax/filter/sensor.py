@@ -25,6 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dogm_jax.filter import fusion
 from dogm_jax.filter.params import FilterParams
 
 
@@ -74,7 +75,10 @@ def classify_points(points, mask, sensor_pose, params: FilterParams):
     finite = jnp.all(jnp.isfinite(points), axis=-1)
     kept = mask & pose_ok
     valid = kept & finite
-    xyz = jnp.where(valid[:, None], points, 0.0) @ pose[:3, :3].T + pose[:3, 3]
+    # The rigid transform as sums of products, not a (P, 3) x (3, 3) matrix product: XLA's CPU
+    # backend hands that to YNNPACK, which took ~0.9 ms for it; elementwise it fuses with the rest.
+    kept_points = jnp.where(valid[:, None], points, 0.0)
+    xyz = sum(kept_points[:, j, None] * pose[None, :3, j] for j in range(3)) + pose[:3, 3]
     sensor_xy = pose[:2, 3]
     rng = jnp.hypot(xyz[:, 0] - sensor_xy[0], xyz[:, 1] - sensor_xy[1])
     in_range = (rng >= params.min_range_m) & (rng <= params.max_range_m)
@@ -174,9 +178,10 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     dx, dy = cx - sensor_xy[0], cy - sensor_xy[1]
     cell_range = jnp.hypot(dx, dy)  # (H, W)
     cell_bin = azimuth_bin(dx, dy, num_bins)
-    cell_hit = jnp.take(jnp.where(has_hit, r_hit, 0.0), cell_bin)
-    cell_has_hit = jnp.take(has_hit, cell_bin)
-    cell_reach = jnp.take(r_reach, cell_bin)
+    # One gather of a (bins, 3) table: three gathers would each recompute every cell's azimuth.
+    bin_table = jnp.stack([jnp.where(has_hit, r_hit, 0.0), has_hit.astype(jnp.float32), r_reach], -1)
+    cell_hit, cell_has_hit, cell_reach = jnp.moveaxis(fusion.materialise(bin_table[cell_bin]), -1, 0)
+    cell_has_hit = cell_has_hit > 0.5
 
     in_range = cell_range <= params.max_range_m
     z = (cell_range - cell_hit) / params.hit_range_std_m
@@ -200,4 +205,6 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     free = jnp.where(beside_hit, 0.0, jnp.minimum(free, 1.0 - occupied))
 
     diag = diag._replace(points_obstacle_outside_grid=jnp.sum(is_obstacle & ~inside, dtype=jnp.int32))
-    return Evidence(occupied=occupied.astype(jnp.float32), free=free.astype(jnp.float32)), diag
+    # Materialised: each of the step's many consumers of the evidence would recompute it (`fusion`).
+    evidence = fusion.materialise(jnp.stack([occupied, free]).astype(jnp.float32))
+    return Evidence(occupied=evidence[0], free=evidence[1]), diag
