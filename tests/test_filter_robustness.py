@@ -1,5 +1,7 @@
 """Invariants under hostile input; vmap / jit / NumPy-reference agreement; no retracing."""
 
+import re
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -7,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import box_world
 
-from dogm_jax.filter import FilterParams, draw_step_noise, init, reference, run, step, step_with_noise
+from dogm_jax.filter import FilterParams, draw_step_noise, fusion, init, reference, run, step, step_with_noise
 from dogm_jax.grid import GridSpec
 
 
@@ -207,16 +209,12 @@ def test_masks_must_be_bool_per_point_and_poses_rigid():
 
 def _hlo_fusions_with(op: str, fn, *args) -> int:
     """How many fused computations of ``fn``'s compiled HLO contain both ``op`` and a gather."""
-    import re
-
     hlo = jax.jit(fn).lower(*args).compile().as_text()
     bodies = re.findall(r"^%\S+ \(.*?^}", hlo, re.MULTILINE | re.DOTALL)
     return sum(1 for body in bodies if f" {op}(" in body and " gather(" in body)
 
 
 def test_materialise_returns_its_input_and_keeps_per_cell_work_out_of_per_particle_gathers():
-    from dogm_jax.filter import fusion
-
     values = jnp.array([[jnp.nan, -2.0, 0.0, -0.0], [jnp.inf, -jnp.inf, 1.2e-38, -7.25]], jnp.float32)
     for out in (jax.jit(fusion.materialise)(values), jax.vmap(fusion.materialise)(values)):
         np.testing.assert_array_equal(np.asarray(out).view(np.uint32), np.asarray(values).view(np.uint32))  # bit for bit
@@ -225,7 +223,8 @@ def test_materialise_returns_its_input_and_keeps_per_cell_work_out_of_per_partic
 
     # The reason it exists: a per-cell expression gathered per particle. Fused into the gather,
     # the expression (here: its sines) is evaluated once per particle; materialised, once per
-    # cell. At the paper grid's sizes (compiled only): XLA does fuse small reductions into gathers.
+    # cell. At the paper grid's sizes (compiled, not run), where XLA's fusion choices are the
+    # step's: they depend on the sizes (a small reduction, for one, is fused into a gather).
     cells = jnp.zeros((600, 600), jnp.float32)
     index = jnp.zeros((2**18,), jnp.int32)
     per_cell = lambda g: jnp.sin(3.0 * g) * jnp.sin(5.0 * g) + g
