@@ -130,3 +130,17 @@ def test_a_config_without_the_edge_velocity_keeps_the_digests_of_before_it():
     stored_off, stored_on = json.loads(off.to_json()), json.loads(on.to_json())
     assert not set(EDGE_FIELDS) & set(stored_off["filter"]) and set(EDGE_FIELDS) <= set(stored_on["filter"])
     assert config_from_json(stored_off) == off and config_from_json(stored_on) == on
+
+
+def test_a_config_without_the_turn_rate_keeps_the_digests_of_before_it():
+    """A zero turn-rate noise (the default: straight-moving particles, the filter from before the
+    turn rate) is left out of a stored config, so the digests of datasets built without it stay;
+    a stored config that has it reads back with it."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    from dogm_jax.filter.params import TURN_FIELDS
+    off = BuildConfig()
+    on = dataclasses.replace(off, filter=off.filter.replace(turn_rate_noise_rad_per_sqrt_s=0.5))
+    stored_off, stored_on = json.loads(off.to_json()), json.loads(on.to_json())
+    assert not set(TURN_FIELDS) & set(stored_off["filter"]) and set(TURN_FIELDS) <= set(stored_on["filter"])
+    assert config_from_json(stored_off) == off and config_from_json(stored_on) == on
+    assert off.to_json() != on.to_json()

@@ -185,6 +185,20 @@ def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_param
     assert np.nanmax(result.static_dynamic_share[counted]) < 0.01
 
 
+def test_a_turn_rate_state_tracks_a_turning_car_better(check_params):
+    """With coordinated-turn particles (each turns its velocity at a rate of its own, a random
+    walk) the turning car's velocity lags the turn less than with straight-moving ones (1.78 m/s
+    after 2 s, the test above). Measured with seed 0: 1.00 m/s, per cell 1.19 (README)."""
+    params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5)
+    result = check_scene(params, synthetic.vehicle_scene("turning", 7.0, 0.0), lidar=CHECK_LIDAR, seed=0)
+    print(f"turning 7 m/s, turn-rate noise 0.5 rad/s/sqrt(s): dynamic-dominant after 1 s {result.moving_dynamic_share[10]:.2f}; "
+          f"error after 2 s: mean {result.mean_velocity_error[20]:.2f}, per cell {result.cell_velocity_error[20]:.2f} m/s; "
+          f"spread {result.velocity_spread[20]:.2f} m/s")
+    assert result.moving_dynamic_share[10] >= 0.9
+    assert result.mean_velocity_error[20] < 1.3
+    assert result.cell_velocity_error[20] < 1.5
+
+
 def _edge_ages(params, velocity, now_s=1.0, length_m=4.0, width_m=2.0):
     """``(2, H, W)`` event ages of a ``length x width`` box that has moved at ``velocity`` (m/s,
     grid frame) from the grid centre for ``now_s`` seconds, seen as a 10 Hz filter sees it: a cell

@@ -83,14 +83,16 @@ def test_vmap_over_a_batch_equals_each_sequence(small_params, simulate_small):
         chex.assert_trees_all_close(out_b.image[i], out_i.image, atol=1e-5)
 
 
-def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_params, simulate_small):
-    """Step by step from the same state and noise, the grids agree.
+@pytest.mark.parametrize("turn_rate_noise", [0.0, 0.5])
+def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_params, simulate_small, turn_rate_noise):
+    """Step by step from the same state and noise, the grids agree (with straight-moving
+    particles, the default, and with turning ones).
 
     float32 sums run in a different order in XLA and NumPy, so a rare discrete decision (a
     particle exactly on a cell edge, a resampling count at a boundary) can flip. We allow at most
     0.1% of cells to differ by more than 1e-4 in one step, and 2e-3 in the total masses.
     """
-    params = small_params
+    params = small_params.replace(turn_rate_noise_rad_per_sqrt_s=turn_rate_noise)
     seq = simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0), (15.0, -6.0, 0.0, 10.0, 0.5, 3.0, 0.0, 0.0)), 8)
     jit_step = jax.jit(step_with_noise)
     from dogm_jax.filter.dogm import block_index, edge_velocity
@@ -120,13 +122,15 @@ def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_p
         assert np.array_equal(np.asarray(ours.edge_age), oracle.edge_age), t
         flipped = np.asarray(edge_velocity(ours.edge_age, params)[1]) != reference.edge_velocity(oracle.edge_age, params)[1]
         in_flipped = max(int(flipped.reshape(-1)[np.asarray(block_index(cell_of(p), params))].sum()) for p in (ours.particles, oracle.particles))
-        for field, edges in (("vx", np.linspace(-30, 30, 61)), ("x", np.linspace(-5, 25, 61))):
+        for field, edges in (("vx", np.linspace(-30, 30, 61)), ("x", np.linspace(-5, 25, 61)), ("turn_rate", np.linspace(-3, 3, 61))):
             h_ours = np.histogram(np.asarray(getattr(ours.particles, field)), edges)[0]
             h_ref = np.histogram(getattr(oracle.particles, field), edges)[0]
             assert np.abs(h_ours - h_ref).sum() <= 0.04 * params.num_particles + 2 * in_flipped, (t, field)
         state = ours
     assert float(np.sum(state.dynamic)) > 1.0  # the comparison covered a state with dynamic mass
     assert np.asarray(edge_velocity(state.edge_age, params)[1]).any()  # ... and newborns at an edge velocity
+    # ... and, with the turn-rate noise, turning particles (without it they all move straight).
+    assert (np.std(np.asarray(state.particles.turn_rate)) > 0.1) == (turn_rate_noise > 0)
 
 
 def test_step_does_not_retrace_across_steps_or_sequences(small_params, simulate_small):

@@ -96,6 +96,7 @@ class Particles(NamedTuple):
     y: jax.Array
     vx: jax.Array
     vy: jax.Array
+    turn_rate: jax.Array  # rad/s, counter-clockwise: the velocity turns at this rate (0 = straight)
     weight: jax.Array  # dynamic mass carried; 0 = dead
 
 
@@ -120,6 +121,7 @@ class StepNoise(NamedTuple):
     birth_velocity: jax.Array  # (N_b, 2) normal: newborn velocity
     birth_u0: jax.Array  # () uniform: systematic sampling offset of the newborn cells
     resample_u0: jax.Array  # () uniform: systematic resampling offset
+    turn_rate: jax.Array  # (N,) zero mean, unit variance: particle turn-rate noise
 
 
 class StepDiagnostics(NamedTuple):
@@ -167,7 +169,7 @@ def init(params: FilterParams) -> FilterState:
     p = jnp.zeros((params.num_particles,), jnp.float32)
     _, hc, wc = motion_blocks(params)
     never = jnp.full((2,) + shape, _NEVER_S, jnp.float32)
-    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p), jnp.zeros((hc, wc), jnp.float32), never)
+    return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p, p), jnp.zeros((hc, wc), jnp.float32), never)
 
 
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
@@ -178,14 +180,16 @@ def draw_step_noise(key, params: FilterParams) -> StepNoise:
     # CPU, the hash (a Weyl sequence through murmur3's 32-bit finaliser, as in SplitMix)
     # ~0.3 ms. Each 32-bit word gives two 16-bit uniforms (65,536 levels are plenty for noise).
     seeds = jax.random.bits(key, (3,), jnp.uint32)
-    words = _hash32(jnp.arange(2 * (n + nb), dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + seeds[0])
-    uniform = (jnp.stack([words & 0xFFFF, words >> 16], -1).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)  # (2(n + nb), 2)
+    turning = params.turn_rate_noise_rad_per_sqrt_s > 0
+    words = _hash32(jnp.arange(2 * (n + nb) + turning * n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + seeds[0])
+    uniform = (jnp.stack([words & 0xFFFF, words >> 16], -1).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)  # (2(n + nb) [+ n], 2)
     # Process noise is uniform on [-sqrt(3), sqrt(3)] (unit variance), not Gaussian: inside the
     # step the Gaussian's erf_inv over 4N numbers cost ~20 ms per step on a 2-core CPU, and the
     # shape of a per-step random walk hardly matters (its sum over steps is near-Gaussian anyway).
     half_width = 3.0**0.5
     process = (2.0 * uniform[: 2 * n] - 1.0) * half_width
-    birth_u = uniform[2 * n :]
+    birth_u = uniform[2 * n : 2 * (n + nb)]
+    turn = (2.0 * uniform[2 * (n + nb) :, 0] - 1.0) * half_width if turning else jnp.zeros((n,), jnp.float32)
     # Newborn velocities are Gaussian (Box-Muller): the prior's shape matters there.
     radius = jnp.sqrt(-2.0 * jnp.log(birth_u[nb:, 0]))
     angle = 2.0 * jnp.pi * birth_u[nb:, 1]
@@ -197,6 +201,7 @@ def draw_step_noise(key, params: FilterParams) -> StepNoise:
         birth_velocity=jnp.stack([radius * jnp.cos(angle), radius * jnp.sin(angle)], -1),
         birth_u0=u0[0],
         resample_u0=u0[1],
+        turn_rate=turn,
     )
 
 
@@ -225,16 +230,29 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
     p = state.particles
     sig_v = params.velocity_noise_mps_per_sqrt_s * jnp.sqrt(dt)
     sig_p = params.position_noise_m_per_sqrt_s * jnp.sqrt(dt)
-    vx = p.vx + sig_v * noise.velocity[:, 0]
-    vy = p.vy + sig_v * noise.velocity[:, 1]
+    turning = params.turn_rate_noise_rad_per_sqrt_s > 0  # static: straight particles compile without it
+    if turning:
+        # Coordinated turn: the velocity turns by the mean turn rate over the step (the turn
+        # rate itself is a random walk), then takes the acceleration noise.
+        turn_rate = p.turn_rate + params.turn_rate_noise_rad_per_sqrt_s * jnp.sqrt(dt) * noise.turn_rate
+        angle = 0.5 * (p.turn_rate + turn_rate) * dt
+        cos, sin = jnp.cos(angle), jnp.sin(angle)
+        vx0, vy0 = cos * p.vx - sin * p.vy, sin * p.vx + cos * p.vy
+    else:
+        turn_rate, vx0, vy0 = jnp.zeros_like(p.turn_rate), p.vx, p.vy
+    vx = vx0 + sig_v * noise.velocity[:, 0]
+    vy = vy0 + sig_v * noise.velocity[:, 1]
     # Mid-point integration: the velocity noise is an acceleration over the step.
     x = p.x + 0.5 * (p.vx + vx) * dt + sig_p * noise.position[:, 0]
     y = p.y + 0.5 * (p.vy + vy) * dt + sig_p * noise.position[:, 1]
     # Materialise the moved particles once: XLA would fuse the noise transform into each of the
     # many consumers of x, y, vx, vy and compute it over and over (`fusion`).
-    x, y, vx, vy = fusion.materialise(jnp.stack([x, y, vx, vy]))
+    if turning:
+        x, y, vx, vy, turn_rate = fusion.materialise(jnp.stack([x, y, vx, vy, turn_rate]))
+    else:
+        x, y, vx, vy = fusion.materialise(jnp.stack([x, y, vx, vy]))
     live = p.weight > 0
-    finite = jnp.isfinite(x) & jnp.isfinite(y) & jnp.isfinite(vx) & jnp.isfinite(vy)
+    finite = jnp.isfinite(x) & jnp.isfinite(y) & jnp.isfinite(vx) & jnp.isfinite(vy) & jnp.isfinite(turn_rate)
     cell, inside = grid.flat_index(jnp.stack([jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)], -1))
     alive = live & finite & inside
     zero = jnp.float32(0.0)
@@ -258,6 +276,7 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
         y=jnp.where(alive, y, zero),
         vx=jnp.where(alive, vx, zero),
         vy=jnp.where(alive, vy, zero),
+        turn_rate=jnp.where(alive, turn_rate, zero),
         weight=weight,
     )
     dynamic_raw = jax.ops.segment_sum(moved.weight, cell, grid.num_cells).reshape(grid.shape)
@@ -582,19 +601,21 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
     speed = jnp.hypot(v[:, 0], v[:, 1])
     v = v * jnp.minimum(1.0, params.max_speed_mps / jnp.maximum(speed, _TINY))[:, None]
     placed = (per_cell.reshape(grid.shape) > 0) & (total > 0)
-    return Particles(x, y, v[:, 0], v[:, 1], weight), placed
+    return Particles(x, y, v[:, 0], v[:, 1], jnp.zeros_like(x), weight), placed
 
 
-def resample(particles: Particles, num_particles: int, u0) -> Particles:
-    """Systematic resampling to ``num_particles`` particles of equal weight (total mass kept)."""
+def resample(particles: Particles, num_particles: int, u0, *, turning: bool = True) -> Particles:
+    """Systematic resampling to ``num_particles`` particles of equal weight (total mass kept).
+    ``turning`` (static) False: every turn rate is 0 and is not gathered."""
     idx = systematic_indices(particles.weight, num_particles, u0)
     total = jnp.sum(particles.weight)
-    # One row gather from a materialised (M, 4) array: gathering the four fields separately
+    # One row gather from a materialised (M, 4 or 5) array: gathering the fields separately
     # made XLA fuse (and recompute) their producers into each gather, ~5 ms each at 2^18.
-    stacked = fusion.materialise(jnp.stack([particles.x, particles.y, particles.vx, particles.vy], 1))
-    drawn = stacked[idx]
+    fields = [particles.x, particles.y, particles.vx, particles.vy] + ([particles.turn_rate] if turning else [])
+    drawn = fusion.materialise(jnp.stack(fields, 1))[idx]
     weight = jnp.full((num_particles,), total / num_particles, jnp.float32)
-    return Particles(drawn[:, 0], drawn[:, 1], drawn[:, 2], drawn[:, 3], weight)
+    turn_rate = drawn[:, 4] if turning else jnp.zeros((num_particles,), jnp.float32)
+    return Particles(drawn[:, 0], drawn[:, 1], drawn[:, 2], drawn[:, 3], turn_rate, weight)
 
 
 _POINTS_HINT = "points are (x, y, z) in the sensor frame: keep the first 3 columns of (N, 4 or 5) nuScenes-style points"
@@ -637,7 +658,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     unknown = jnp.clip(1.0 - free - static - dynamic, 0.0, 1.0)
 
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), persistent, newborn)
-    particles = resample(both, params.num_particles, noise.resample_u0)
+    particles = resample(both, params.num_particles, noise.resample_u0, turning=params.turn_rate_noise_rad_per_sqrt_s > 0)
     new_state = FilterState(free, static, dynamic, unknown, particles, motion, edge_age)
     diagnostics = StepDiagnostics(
         sensor=sensor_diag,
@@ -749,7 +770,7 @@ def _forecast(state: FilterState, params: FilterParams, key, dt: float, num_step
             noise = draw_step_noise(k, params)
         else:  # predict reads only the process noise; no random numbers are drawn
             zeros = jnp.zeros((params.num_particles, 2), jnp.float32)
-            noise = StepNoise(zeros, zeros, None, None, None, None)
+            noise = StepNoise(zeros, zeros, None, None, None, None, zeros[:, 0])
         pred = predict(carry, jnp.float32(dt), noise, params)
         # Particle weights capped as the cell's D (what `update` does with a vacuous measurement).
         particles = pred.particles._replace(weight=pred.particles.weight * pred.cap.reshape(-1)[pred.cell])

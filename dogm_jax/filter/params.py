@@ -16,7 +16,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
-                  "edge_velocity")
+                  "edge_velocity", "turn_rate_noise_rad_per_sqrt_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +47,12 @@ class FilterParams:
         ``exp(-dt / tau)`` of the free, static and dynamic masses (> 0).
       velocity_noise_mps_per_sqrt_s: velocity random walk of the particles, std per sqrt(second).
       position_noise_m_per_sqrt_s: position jitter of the particles, std per sqrt(second).
+      turn_rate_noise_rad_per_sqrt_s (static: 0 compiles a step without turn rates): random walk
+        of the particles' turn rate (coordinated-turn motion: each particle's velocity turns at
+        its own rate), std per sqrt(second). 0 (the
+        default): the turn rate stays 0 and the particles move straight (constant velocity),
+        bit for bit the filter from before the turn rate. On, a turning car is tracked better
+        and straight ones worse (the README's table): off until a model mixture decides it.
       birth_velocity_std_mps: std of each velocity component of newborn particles.
       max_speed_mps: newborn velocities are clipped to this speed (> 0).
       informed_birth_std_mps / informed_birth_min_mass: every other newborn particle is born
@@ -102,6 +108,7 @@ class FilterParams:
     ageing_time_constant_s: float = 2.0
     velocity_noise_mps_per_sqrt_s: float = 1.0
     position_noise_m_per_sqrt_s: float = 0.2
+    turn_rate_noise_rad_per_sqrt_s: float = 0.0
     birth_velocity_std_mps: float = 8.0
     max_speed_mps: float = 30.0
     informed_birth_std_mps: float = 1.0
@@ -131,7 +138,7 @@ class FilterParams:
             "min_range_m": non_negative, "max_range_m": positive, "ground_max_height_m": number(), "obstacle_max_height_m": number(),
             "hit_range_std_m": positive, "occupied_mass": mass, "free_mass_near": mass, "free_mass_far": mass,
             "ageing_time_constant_s": positive, "velocity_noise_mps_per_sqrt_s": non_negative,
-            "position_noise_m_per_sqrt_s": non_negative, "birth_velocity_std_mps": non_negative, "max_speed_mps": positive,
+            "position_noise_m_per_sqrt_s": non_negative, "turn_rate_noise_rad_per_sqrt_s": non_negative, "birth_velocity_std_mps": non_negative, "max_speed_mps": positive,
             "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
@@ -160,19 +167,23 @@ class FilterParams:
 
 
 EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_events", "edge_min_fit")
+TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
-# configs from before the edge velocity existed ran the filter without it.
-ABSENT_FIELD_VALUES = {"edge_velocity": False}
+# configs from before the edge velocity existed ran the filter without it, and those from before
+# the turn rate with straight-moving particles.
+ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0}
 
 
 def stored_fields(fields: dict) -> dict:
     """The fields of a `FilterParams` (as ``dataclasses.asdict``) that a stored config keeps:
-    without the edge velocity its parameters change nothing and are left out, so a dataset or a
-    run of the filter without it has the config (and the digests) of one from before it existed.
-    `ABSENT_FIELD_VALUES` reads such a config back."""
-    if fields.get("edge_velocity", True):
-        return fields
-    return {name: value for name, value in fields.items() if name not in EDGE_FIELDS}
+    without the edge velocity its parameters change nothing and are left out, and so is a zero
+    turn-rate noise (the particles then move straight, bit for bit as before the turn rate
+    existed), so a dataset or a run of the filter without them has the config (and the digests)
+    of one from before they existed. `ABSENT_FIELD_VALUES` reads such a config back."""
+    left_out = () if fields.get("edge_velocity", True) else EDGE_FIELDS
+    if fields.get("turn_rate_noise_rad_per_sqrt_s", 0.0) == 0.0:
+        left_out += TURN_FIELDS
+    return {name: value for name, value in fields.items() if name not in left_out}
 
 
 def _is_concrete_number(value) -> bool:

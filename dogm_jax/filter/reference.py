@@ -154,12 +154,15 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     source_cell, _ = grid.flat_index(np.stack([p.x, p.y], -1))
     sig_v = f32(params.velocity_noise_mps_per_sqrt_s) * np.sqrt(dt)
     sig_p = f32(params.position_noise_m_per_sqrt_s) * np.sqrt(dt)
-    vx = p.vx + sig_v * noise.velocity[:, 0]
-    vy = p.vy + sig_v * noise.velocity[:, 1]
+    turn_rate = p.turn_rate + f32(params.turn_rate_noise_rad_per_sqrt_s) * np.sqrt(dt) * noise.turn_rate
+    angle = f32(0.5) * (p.turn_rate + turn_rate) * dt
+    cos, sin = np.cos(angle), np.sin(angle)
+    vx = cos * p.vx - sin * p.vy + sig_v * noise.velocity[:, 0]
+    vy = sin * p.vx + cos * p.vy + sig_v * noise.velocity[:, 1]
     x = p.x + f32(0.5) * (p.vx + vx) * dt + sig_p * noise.position[:, 0]
     y = p.y + f32(0.5) * (p.vy + vy) * dt + sig_p * noise.position[:, 1]
     with np.errstate(invalid="ignore", over="ignore"):
-        finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(vx) & np.isfinite(vy)
+        finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(vx) & np.isfinite(vy) & np.isfinite(turn_rate)
         cell, inside = grid.flat_index(np.stack([np.where(finite, x, 0), np.where(finite, y, 0)], -1))
     alive = (p.weight > 0) & finite & inside
     weight = np.where(alive, p.weight * keep, f32(0))
@@ -257,11 +260,12 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     all_y = np.concatenate([np.where(alive, y, 0), born_y])
     all_vx = np.concatenate([np.where(alive, vx, 0), v[:, 0]])
     all_vy = np.concatenate([np.where(alive, vy, 0), v[:, 1]])
+    all_turn = np.concatenate([np.where(alive, turn_rate, 0), np.zeros_like(born_x)])
     all_w = np.concatenate([persistent_weight, born_weight]).astype(f32)
     idx = systematic_indices(all_w, params.num_particles, noise.resample_u0)
     n = params.num_particles
     particles = Particles(
-        all_x[idx].astype(f32), all_y[idx].astype(f32), all_vx[idx].astype(f32), all_vy[idx].astype(f32),
+        all_x[idx].astype(f32), all_y[idx].astype(f32), all_vx[idx].astype(f32), all_vy[idx].astype(f32), all_turn[idx].astype(f32),
         np.full(n, all_w.sum(dtype=f32) / f32(n), f32),
     )
     return FilterState(
