@@ -1,8 +1,9 @@
 """`FilterParams`: every parameter of the DOGM filter, validated, in SI units.
 
 `FilterParams` is a pytree: the float parameters are leaves (changing them does not recompile a
-jitted step) and the shape-defining ones (grid, particle counts, azimuth bins, the no-return
-policy) are static metadata. Pass it to `vmap` with ``in_axes=None``.
+jitted step) and the ones that decide what is compiled (grid, particle counts, azimuth bins, the
+no-return policy, the motion radius, the edge velocity and the turn-rate noise) are static
+metadata. Pass it to `vmap` with ``in_axes=None``.
 """
 
 from __future__ import annotations
