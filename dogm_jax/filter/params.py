@@ -50,10 +50,10 @@ class FilterParams:
       position_noise_m_per_sqrt_s: position jitter of the particles, std per sqrt(second).
       turn_rate_noise_rad_per_sqrt_s (static: 0 compiles a step without turn rates): random walk
         of the particles' turn rate (coordinated-turn motion: each particle's velocity turns at
-        its own rate), std per sqrt(second). 0 (the
-        default): the turn rate stays 0 and the particles move straight (constant velocity),
-        bit for bit the filter from before the turn rate. On, a turning car is tracked better
-        and straight ones worse (the README's table): off until a model mixture decides it.
+        its own rate), std per sqrt(second). 0 (the default): the turn rate stays 0 and the
+        particles move straight (constant velocity), bit for bit the filter from before the turn
+        rate. On, a turning car is tracked better and straight ones worse (the README's table):
+        off until a mixture of the two models decides it.
       birth_velocity_std_mps: std of each velocity component of newborn particles.
       max_speed_mps: newborn velocities are clipped to this speed (> 0).
       informed_birth_std_mps / informed_birth_min_mass: every other newborn particle is born
