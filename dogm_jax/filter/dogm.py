@@ -12,8 +12,8 @@ F and S stay in their cells; particles move at constant velocity with process no
 its own turn rate, a random walk; off by default, since it tracks turning cars better and
 straight ones worse) and carry the dynamic mass into the cells they reach (``D_p =
 segment_sum(weights)``, capped at 1); incoming dynamic mass displaces F and S proportionally.
-The net dynamic mass that clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes *vacated* unknown mass, which the measurement
-resolves: free where the scan sees free space, static where it still sees occupancy (the mass
+The net dynamic mass that clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes
+*vacated* unknown mass, which the measurement resolves: free where the scan sees free space, static where it still sees occupancy (the mass
 had not moved). Particles that leave a cell the scan still measures occupied are penalised
 (``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
 drives up, moves like an object to the particles but leaves occupancy behind.
