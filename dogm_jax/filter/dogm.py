@@ -9,15 +9,15 @@ One step (`step`) is: inverse sensor model -> predict -> update -> birth -> resa
 Predict (dt seconds): every mass keeps a fraction ``keep = exp(-dt / tau)``, the rest ages into U.
 F and S stay in their cells; particles move at constant velocity with process noise (or, with
 ``turn_rate_noise_rad_per_sqrt_s > 0``, in a coordinated turn: each particle's velocity turns at
-its own turn rate, a random walk; off by default, since it tracks turning cars better and
-straight ones worse) and carry the dynamic mass into the cells they reach (``D_p =
-segment_sum(weights)``, capped at 1); incoming dynamic mass displaces F and S proportionally.
-The net dynamic mass that clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes
-*vacated* unknown mass, which the measurement resolves: free where the scan sees free space, static where it still sees occupancy (the mass
-had not moved). Particles that leave a cell the scan still measures occupied are penalised
-(``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
-drives up, moves like an object to the particles but leaves occupancy behind.
-Particles that leave the grid, or become non-finite, die (weight 0) and are counted.
+its own turn rate, a random walk; off by default, since it tracks turning cars better and straight
+ones worse) and carry the dynamic mass into the cells they reach (``D_p = segment_sum(weights)``,
+capped at 1); incoming dynamic mass displaces F and S proportionally. The net dynamic mass that
+clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes *vacated* unknown mass, which
+the measurement resolves: free where the scan sees free space, static where it still sees occupancy
+(the mass had not moved). Particles that leave a cell the scan still measures occupied are
+penalised (``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
+drives up, moves like an object to the particles but leaves occupancy behind. Particles that leave
+the grid, or become non-finite, die (weight 0) and are counted.
 
 Update with the measurement masses ``(m_O, m_F, m_U = 1 - m_O - m_F)`` (Dempster's rule, the
 conflict ``K = (S_p + D_p) m_F`` normalised away), except that occupancy seen where the prediction
