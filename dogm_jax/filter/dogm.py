@@ -174,6 +174,12 @@ def init(params: FilterParams) -> FilterState:
     return FilterState(zeros, zeros, zeros, jnp.ones(shape, jnp.float32), Particles(p, p, p, p, p, p), jnp.zeros((hc, wc), jnp.float32), never)
 
 
+def turns(params: FilterParams) -> bool:
+    """Whether the particles carry turn rates (static: ``turn_rate_noise_rad_per_sqrt_s > 0``);
+    without them the step compiles with neither the turn-rate noise nor the rotation."""
+    return params.turn_rate_noise_rad_per_sqrt_s > 0
+
+
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
     """Draw the random numbers of one step from ``key``."""
     n, nb = params.num_particles, params.num_birth_particles
@@ -182,7 +188,7 @@ def draw_step_noise(key, params: FilterParams) -> StepNoise:
     # CPU, the hash (a Weyl sequence through murmur3's 32-bit finaliser, as in SplitMix)
     # ~0.3 ms. Each 32-bit word gives two 16-bit uniforms (65,536 levels are plenty for noise).
     seeds = jax.random.bits(key, (3,), jnp.uint32)
-    turning = params.turn_rate_noise_rad_per_sqrt_s > 0
+    turning = turns(params)
     words = _hash32(jnp.arange(2 * (n + nb) + turning * n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + seeds[0])
     uniform = (jnp.stack([words & 0xFFFF, words >> 16], -1).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)  # (2(n + nb) [+ n], 2)
     # Process noise is uniform on [-sqrt(3), sqrt(3)] (unit variance), not Gaussian: inside the
@@ -232,7 +238,7 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
     p = state.particles
     sig_v = params.velocity_noise_mps_per_sqrt_s * jnp.sqrt(dt)
     sig_p = params.position_noise_m_per_sqrt_s * jnp.sqrt(dt)
-    turning = params.turn_rate_noise_rad_per_sqrt_s > 0  # static: straight particles compile without it
+    turning = turns(params)
     if turning:
         # Coordinated turn: the velocity turns by the mean turn rate over the step (the turn
         # rate itself is a random walk), then takes the acceleration noise.
@@ -606,7 +612,7 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
     return Particles(x, y, v[:, 0], v[:, 1], jnp.zeros_like(x), weight), placed
 
 
-def resample(particles: Particles, num_particles: int, u0, *, turning: bool = True) -> Particles:
+def resample(particles: Particles, num_particles: int, u0, *, turning: bool) -> Particles:
     """Systematic resampling to ``num_particles`` particles of equal weight (total mass kept).
     ``turning`` (static) False: every turn rate is 0 and is not gathered."""
     idx = systematic_indices(particles.weight, num_particles, u0)
@@ -660,7 +666,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     unknown = jnp.clip(1.0 - free - static - dynamic, 0.0, 1.0)
 
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), persistent, newborn)
-    particles = resample(both, params.num_particles, noise.resample_u0, turning=params.turn_rate_noise_rad_per_sqrt_s > 0)
+    particles = resample(both, params.num_particles, noise.resample_u0, turning=turns(params))
     new_state = FilterState(free, static, dynamic, unknown, particles, motion, edge_age)
     diagnostics = StepDiagnostics(
         sensor=sensor_diag,
