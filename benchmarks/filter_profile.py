@@ -25,7 +25,7 @@ import tempfile
 
 import jax
 
-from benchmarks.filter_throughput import WARMUP_CALLS, median_ms, step_call
+from benchmarks.filter_throughput import EDGE_SETTINGS, WARMUP_CALLS, median_ms, step_call
 from dogm_jax.filter import FilterParams
 from dogm_jax.sim import synthetic
 
@@ -61,9 +61,11 @@ def main():
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--top", type=int, default=30)
+    parser.add_argument("--edge-velocity", choices=list(EDGE_SETTINGS), default="on",
+                        help="on (with the edge likelihood, the default filter), no-likelihood or off")
     args = parser.parse_args()
     n = 2**args.log2_particles
-    params = FilterParams(num_particles=n, num_birth_particles=n // 8)
+    params = FilterParams(num_particles=n, num_birth_particles=n // 8, **EDGE_SETTINGS[args.edge_velocity])
     seq = synthetic.simulate(synthetic.street_world(0), 11, 0.1, jax.random.key(0), ego_velocity=(5.0, 0.0))
     fn, fn_args, _, _ = step_call(params, seq, args.batch)
     for _ in range(1 + WARMUP_CALLS):  # compile and warm up

@@ -9,7 +9,10 @@ reported separately. Milliseconds are per grid update (a batch of 8 counts 8 upd
 
     python -m benchmarks.filter_throughput            # full table (a few minutes on 2 cores)
     python -m benchmarks.filter_throughput --quick    # 2^16 and 2^18, batch 1 only
-    python -m benchmarks.filter_throughput --log2-particles 18 --batches 1 --edge-velocity on off  # its cost
+    python -m benchmarks.filter_throughput --log2-particles 18 --batches 1 --edge-velocity on no-likelihood off  # their cost
+
+``--edge-velocity``: ``on`` is the default filter (the edge velocity and its likelihood),
+``no-likelihood`` the edge velocity without the edge likelihood, ``off`` neither.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from dogm_jax.filter import FilterParams, dogm, reference
 from dogm_jax.sim import synthetic
 
 WARMUP_CALLS = 3
+EDGE_SETTINGS = {"on": {}, "no-likelihood": {"edge_likelihood_std": 0.0}, "off": {"edge_velocity": False}}
 
 
 def median_ms(fn, repeats):
@@ -84,8 +88,9 @@ def main():
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--numpy-repeats", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="2^16 and 2^18 at batch 1, fewer repeats")
-    parser.add_argument("--edge-velocity", nargs="+", choices=["on", "off"], default=["on"],
-                        help="FilterParams.edge_velocity of the rows (both: the cost of the edge velocity, measured in one run)")
+    parser.add_argument("--edge-velocity", nargs="+", choices=list(EDGE_SETTINGS), default=["on"],
+                        help="the edge velocity of the rows: on (with the edge likelihood, the default), no-likelihood, off "
+                             "(several: their cost, measured in one run)")
     args = parser.parse_args()
     if args.quick:
         args.log2_particles, args.batches, args.repeats, args.numpy_repeats = [16, 18], [1], 5, 3
@@ -101,7 +106,7 @@ def main():
         n = 2**log2
         for batch in args.batches:
             for edge in args.edge_velocity:
-                params = FilterParams(num_particles=n, num_birth_particles=n // 8, edge_velocity=edge == "on")
+                params = FilterParams(num_particles=n, num_birth_particles=n // 8, **EDGE_SETTINGS[edge])
                 jax_ms, compile_s, numpy_ms = bench_config(params, seq, batch, args.repeats, args.numpy_repeats)
                 print(f"| 2^{log2} | 2^{log2 - 3} | {batch} | {edge} | {jax_ms:.1f} | {compile_s:.1f} | {numpy_ms:.0f} | "
                       f"{numpy_ms / jax_ms:.1f}x |", flush=True)

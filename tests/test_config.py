@@ -144,3 +144,18 @@ def test_a_config_without_the_turn_rate_keeps_the_digests_of_before_it():
     assert not set(TURN_FIELDS) & set(stored_off["filter"]) and set(TURN_FIELDS) <= set(stored_on["filter"])
     assert config_from_json(stored_off) == off and config_from_json(stored_on) == on
     assert off.to_json() != on.to_json()
+
+
+def test_a_config_from_before_the_edge_likelihood_reads_back_without_it():
+    """A stored config with the edge velocity but without the edge likelihood's fields (every
+    dataset built before it) reads back with ``edge_likelihood_std = 0``: the filter that built
+    it. Turned off, the likelihood's fields are left out again; on (the default), they are stored."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    from dogm_jax.filter.params import LIKELIHOOD_FIELDS
+    on = BuildConfig()
+    off = dataclasses.replace(on, filter=on.filter.replace(edge_likelihood_std=0.0))
+    stored_off, stored_on = json.loads(off.to_json()), json.loads(on.to_json())
+    assert not set(LIKELIHOOD_FIELDS) & set(stored_off["filter"]) and set(LIKELIHOOD_FIELDS) <= set(stored_on["filter"])
+    assert stored_off["filter"]["edge_velocity"] is True
+    assert config_from_json(stored_off) == off and config_from_json(stored_on) == on
+    assert config_from_json(stored_off).filter.edge_likelihood_std == 0.0

@@ -140,6 +140,12 @@ CHECK_GRID = GridSpec(-5.0, 45.0, -15.0, 15.0, 0.2)
 CHECK_LIDAR = LidarSpec(num_rings=32, num_azimuth=1084, max_range_m=60.0)
 
 
+# The velocity figures are means over these seeds: a particle filter's path is chaotic, so one
+# seed's error after 2 s moves by up to +-0.3 m/s with float32 rounding (another jax version, a
+# changed fusion); the mean of three moves far less.
+SEEDS = (0, 1, 2)
+
+
 @pytest.fixture(scope="module")
 def check_params():
     return FilterParams(grid=CHECK_GRID, num_particles=2**16, num_birth_particles=2**13, num_azimuth_bins=720, max_range_m=60.0)
@@ -159,9 +165,13 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
 
 
 # The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s) are asserted where
-# they are met (receding, oncoming, crossing: 0.39 / 0.65 m/s with the edge velocity, 1.33 / 1.44
-# without); turning (a constant-velocity particle model lags the turn) is held to what was
-# measured (1.8 m/s).
+# they are met with a margin (receding, oncoming, crossing beside a moving ego); the crossing car
+# seen by a static ego (which meets them, by less than a seed's spread), the approach scene's
+# crossing car and the turning car (a constant-velocity particle model lags the turn) are held
+# near what was measured. Measured (seeds 0-2, m/s, error / per-cell error after 2 s; without the
+# edge likelihood in brackets, from the README): away 0.06 / 0.39, toward 0.38 / 0.54, turning
+# 1.80 / 1.90, crossing beside a moving ego 0.41 / 0.49 (0.42 / 0.70), crossing seen by a static
+# ego 0.45 / 0.56 (0.85 / 1.01), the approach scene's crossing car 0.78 / 0.92 (1.25 / 1.51).
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [
@@ -169,34 +179,83 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
         ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.85, 2.1, 2.2),
         ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.7, 0.5, 1.0),
+        ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.65, 0.6, 1.0),
+        ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.4, 1.1, 1.2),
     ],
 )
 def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s,
                                                                      max_cell_error_2s):
-    result = check_scene(check_params, scene, lidar=CHECK_LIDAR, seed=0)
-    counted = result.static_cells >= 20
-    print(f"{name}: dynamic-dominant after 1 s {result.moving_dynamic_share[10]:.2f}; speed after 1/2/3 s "
-          f"{result.speed[[10, 20, 30]].round(2)} (truth {result.true_speed[20]:.1f}); error after 2 s: mean "
-          f"{result.mean_velocity_error[20]:.2f}, per cell {result.cell_velocity_error[20]:.2f} m/s; spread {result.velocity_spread[20]:.2f} m/s; "
-          f"parked car cells with D > 0.5 {np.nanmax(result.static_dynamic_share[counted]):.3f}")
-    assert result.moving_dynamic_share[10] >= min_dynamic_1s
-    assert result.mean_velocity_error[20] < max_error_2s
-    assert result.cell_velocity_error[20] < max_cell_error_2s
-    assert np.nanmax(result.static_dynamic_share[counted]) < 0.01
+    results = [check_scene(check_params, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
+    dynamic_1s = np.mean([r.moving_dynamic_share[10] for r in results])
+    error_2s = np.mean([r.mean_velocity_error[20] for r in results])
+    cell_error_2s = np.mean([r.cell_velocity_error[20] for r in results])
+    static_dynamic = max(np.nanmax(r.static_dynamic_share[r.static_cells >= 20], initial=0.0) for r in results)
+    print(f"{name} (seeds {SEEDS}): dynamic-dominant after 1 s {dynamic_1s:.2f}; speed after 1/2/3 s "
+          f"{np.mean([r.speed[[10, 20, 30]] for r in results], 0).round(2)} (truth {results[0].true_speed[20]:.1f}); error after "
+          f"2 s: mean {error_2s:.2f} (per seed {[round(float(r.mean_velocity_error[20]), 2) for r in results]}), per cell "
+          f"{cell_error_2s:.2f} m/s; spread {np.mean([r.velocity_spread[20] for r in results]):.2f} m/s; static-object cells "
+          f"with D > 0.5 {static_dynamic:.3f}")
+    assert dynamic_1s >= min_dynamic_1s
+    assert error_2s < max_error_2s
+    assert cell_error_2s < max_cell_error_2s
+    assert static_dynamic < 0.01
 
 
-def test_a_turn_rate_state_tracks_a_turning_car_better(check_params):
+def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(check_params):
+    """One step from the same state and random numbers, with and without the edge likelihood
+    (`dogm.edge_likelihood`): the grids and the event ages are the same (only the velocity
+    distribution inside each cell moves), and the particles on a crossing car are closer to its
+    velocity with it. Two seconds on, the car's speed error is far smaller with it."""
+    from dogm_jax.filter import draw_step_noise, step_with_noise
+    scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
+    seq = synthetic.simulate(scene.world, 21, 0.1, jax.random.key(0), CHECK_LIDAR, ego_velocity=scene.ego_velocity)
+    off_params = check_params.replace(edge_likelihood_std=0.0)
+    state, _ = run(init(off_params), seq.points[:15], seq.mask[:15], seq.sensor_poses[:15], seq.dts[:15], off_params, jax.random.key(1))
+    args = (seq.points[15], seq.mask[15], seq.sensor_poses[15], seq.dts[15])
+    noise = draw_step_noise(jax.random.key(2), check_params)
+    on, _ = jax.jit(step_with_noise)(state, *args, check_params, noise)
+    off, _ = jax.jit(step_with_noise)(state, *args, off_params, noise)
+    for name in ("free", "static", "dynamic", "unknown", "edge_age"):
+        assert np.array_equal(np.asarray(getattr(on, name)), np.asarray(getattr(off, name))), name
+    box = seq.boxes[15][scene.moving_ids[0]]
+    truth = np.asarray(synthetic.velocities_at(scene.world, 1.5))[scene.moving_ids[0], :2]
+
+    def error_on_the_car(particles):
+        inside = np.asarray(geometry.box_masks(CHECK_GRID, jnp.asarray(box[None, :5], jnp.float32))[0]).reshape(-1)
+        cell = np.asarray(CHECK_GRID.flat_index(jnp.stack([particles.x, particles.y], -1))[0])
+        on_car = inside[cell] & (np.asarray(particles.weight) > 0)
+        v = np.stack([np.asarray(particles.vx), np.asarray(particles.vy)], -1)[on_car]
+        return float(np.mean(np.hypot(*(v - truth).T))), int(on_car.sum())
+
+    (error_on, n_on), (error_off, n_off) = error_on_the_car(on.particles), error_on_the_car(off.particles)
+    print(f"particles on the crossing car after 1.6 s: mean |v - truth| {error_on:.2f} m/s with the edge likelihood "
+          f"({n_on} particles), {error_off:.2f} without ({n_off})")
+    assert min(n_on, n_off) > 100
+    assert error_on < error_off
+    with_it, without = (np.mean([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed).mean_velocity_error[20] for seed in SEEDS])
+                        for p in (check_params, off_params))
+    print(f"speed error after 2 s (seeds {SEEDS}): {with_it:.2f} m/s with it, {without:.2f} without")
+    assert with_it < 0.75 * without
+
+
+def test_a_turn_rate_state_tracks_a_turning_car(check_params):
     """With coordinated-turn particles (each turns its velocity at a rate of its own, a random
-    walk) the turning car's velocity lags the turn less than with straight-moving ones (1.78 m/s
-    after 2 s, the test above). Measured with seed 0: 1.00 m/s, per cell 1.19 (README)."""
+    walk) the turning car's velocity lags the turn far less than with straight-moving ones
+    (1.78 m/s after 2 s, the test above), and with the edge likelihood picking the right turn
+    rates it meets the issue's targets. Measured with seeds 0-2: 0.44 m/s, per cell 0.80 (1.00 /
+    1.19 with seed 0 before the edge likelihood); asserted below 0.6 / 1.0, a seed's spread above.
+    Off by default: it costs the straight cars (README)."""
     params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5)
-    result = check_scene(params, synthetic.vehicle_scene("turning", 7.0, 0.0), lidar=CHECK_LIDAR, seed=0)
-    print(f"turning 7 m/s, turn-rate noise 0.5 rad/s/sqrt(s): dynamic-dominant after 1 s {result.moving_dynamic_share[10]:.2f}; "
-          f"error after 2 s: mean {result.mean_velocity_error[20]:.2f}, per cell {result.cell_velocity_error[20]:.2f} m/s; "
-          f"spread {result.velocity_spread[20]:.2f} m/s")
-    assert result.moving_dynamic_share[10] >= 0.9
-    assert result.mean_velocity_error[20] < 1.3
-    assert result.cell_velocity_error[20] < 1.5
+    results = [check_scene(params, synthetic.vehicle_scene("turning", 7.0, 0.0), lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
+    dynamic_1s = np.mean([r.moving_dynamic_share[10] for r in results])
+    error_2s = np.mean([r.mean_velocity_error[20] for r in results])
+    cell_error_2s = np.mean([r.cell_velocity_error[20] for r in results])
+    print(f"turning 7 m/s, turn-rate noise 0.5 rad/s/sqrt(s) (seeds {SEEDS}): dynamic-dominant after 1 s {dynamic_1s:.2f}; "
+          f"error after 2 s: mean {error_2s:.2f}, per cell {cell_error_2s:.2f} m/s; "
+          f"spread {np.mean([r.velocity_spread[20] for r in results]):.2f} m/s")
+    assert dynamic_1s >= 0.9
+    assert error_2s < 0.6
+    assert cell_error_2s < 1.0
 
 
 def _edge_ages(params, velocity, now_s=1.0, length_m=4.0, width_m=2.0):

@@ -190,7 +190,7 @@ def _dataclass_from_json(cls, data: dict):
     # Field types are read off the defaults: nested configs are dataclasses, sequences tuples.
     template = cls()
     if cls is FilterParams:
-        data = {**filter_params.ABSENT_FIELD_VALUES, **data}
+        data = filter_params.read_stored_fields(data)
     unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
     if unknown:
         raise ValueError(f"{cls.__name__} has no fields {sorted(unknown)} (a config of another dogm_jax version?)")

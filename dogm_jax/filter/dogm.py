@@ -55,6 +55,12 @@ the times of these events form a surface whose gradient, fitted per block, is th
 velocity of the edge that passed (``v . g = 1``); the constraints of a block's neighbourhood
 (front, rear and sides have different normals) are solved for ``v``, and newborn particles where
 that is valid are born near it. Occupancy out of unknown space (shadows, roofs) makes no events.
+The same constraints are a velocity measurement of the persistent particles (`edge_likelihood`,
+on by default): the occupancy confirms every speed that keeps a particle on a car's body, so
+born slow, particles lingered there for L / dv; they are reweighted by how well their velocity
+meets the normal speeds of the edges around them (each cell's mass kept), where those edges
+agree with the particles' own mean well enough (a gate: a fast front crossing a 1 m block within
+one scan leaves only a side face's flicker to fit).
 
 Where the choices come from: the four states, static mass without particles and birth out of
 unknown space follow CMCDOT (Rummelhard et al. 2015); the persistent/newborn split with p_B, the
@@ -65,8 +71,9 @@ by conflict with observed free space, as in the evidential grids of Steyer et al
 only cells seen free before count as evidence of motion. The vacancy check and the motion
 neighbourhood are this implementation's own; so is the edge velocity, which borrows the
 time-surface flow of event cameras (Benosman et al. 2014, local plane fits of event times) and
-gives the births the kind of velocity information that a radar's Doppler gives a particle DOGM
-with such a sensor.
+gives the births, and through the edge likelihood the persistent particles, the kind of velocity
+information that a radar's Doppler gives the particle DOGM of Nuss et al. (2018) with such a
+sensor; the likelihood's gate is the validation gate of target tracking.
 
 Everything is static-shaped: `jit`, `vmap` (batches of sequences) and `lax.scan` (time, in `run`)
 apply without retracing. Randomness is explicit: `draw_step_noise` draws every random number a
@@ -178,6 +185,12 @@ def turns(params: FilterParams) -> bool:
     """Whether the particles carry turn rates (static: ``turn_rate_noise_rad_per_sqrt_s > 0``);
     without them the step compiles with neither the turn-rate noise nor the rotation."""
     return params.turn_rate_noise_rad_per_sqrt_s > 0
+
+
+def uses_edge_likelihood(params: FilterParams) -> bool:
+    """Whether the step tests the persistent particles against the edge constraints (static:
+    the edge velocity on and ``edge_likelihood_std > 0``; see `edge_likelihood`)."""
+    return params.edge_velocity and params.edge_likelihood_std > 0
 
 
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
@@ -331,6 +344,19 @@ def block_index(cell, params: FilterParams):
     return (cell // cols // b) * wc + (cell % cols) // b
 
 
+def _cell_block_table(params: FilterParams):
+    """``(H * W,)`` int32 numpy: `block_index` of every flat cell (a trace-time constant)."""
+    return _block_table(params.grid, params.motion_radius_m)  # the static fields it depends on
+
+
+@functools.lru_cache(maxsize=8)
+def _block_table(grid, motion_radius_m):
+    import numpy as np
+    b = max(int(round(motion_radius_m / grid.resolution_m)), 1)
+    cell = np.arange(grid.num_cells)
+    return ((cell // grid.cols // b) * -(-grid.cols // b) + (cell % grid.cols) // b).astype(np.int32)
+
+
 def _block_max(values, params: FilterParams):
     """``(H, W)`` non-negative -> ``(Hc, Wc)`` maximum over each block."""
     b, hc, wc = motion_blocks(params)
@@ -458,12 +484,13 @@ def systematic_indices(weights, num_samples: int, u0, *, with_counts: bool = Fal
     return (indices, counts) if with_counts else indices
 
 
-def local_mean_velocity(particles: Particles, cell, params: FilterParams):
+def local_mean_velocity(particles: Particles, block, params: FilterParams):
     """Weighted mean velocity ``(Hc, Wc, 2)`` of the particles in each block's neighbourhood
-    (see `motion_blocks`) and ``(Hc, Wc)`` their total weight."""
+    (see `motion_blocks`) and ``(Hc, Wc)`` their total weight; ``block``: ``(N,)`` int32 the
+    particles' blocks (`block_index` of their cells)."""
     _, hc, wc = motion_blocks(params)
     w = particles.weight
-    sums = jax.ops.segment_sum(jnp.stack([w, w * particles.vx, w * particles.vy], -1), block_index(cell, params), hc * wc)
+    sums = jax.ops.segment_sum(jnp.stack([w, w * particles.vx, w * particles.vy], -1), block, hc * wc)
     sums = _neighbourhood(sums.reshape(hc, wc, 3), jax.lax.add, 0.0)
     mass = sums[..., 0]
     return sums[..., 1:] / jnp.maximum(mass, _TINY)[..., None], mass
@@ -530,7 +557,27 @@ def _edge_gradients(age, params: FilterParams):
     return jnp.stack([gx, gy], -1), jnp.where(valid, n * r2, 0.0)
 
 
-def edge_velocity(edge_age, params: FilterParams):
+class EdgeConstraints(NamedTuple):
+    """The normal-velocity constraints ``g . v = 1`` around each block (see `edge_velocity`)."""
+
+    weight: jax.Array  # (Hc, Wc) total weight of the constraints in the block's 3 x 3 neighbourhood
+    moments: jax.Array  # (Hc, Wc, 5) their weighted means of gx^2, gy^2, gx gy, gx, gy ((s/m)^2, s/m)
+
+
+def edge_constraints(edge_age, params: FilterParams) -> EdgeConstraints:
+    """The edge-time gradients of a block's neighbourhood, arrivals and departures together, as
+    the moments of their constraints ``g . v = 1`` (``edge_age`` ``(2, H, W)``, `edge_events`)."""
+    moments = 0.0
+    for age in edge_age:
+        g, w = _edge_gradients(age, params)
+        gx, gy = g[..., 0], g[..., 1]
+        moments = moments + jnp.stack([w, w * gx * gx, w * gy * gy, w * gx * gy, w * gx, w * gy], -1)
+    moments = _neighbourhood(moments, jax.lax.add, 0.0)
+    weight = moments[..., 0]
+    return EdgeConstraints(weight, moments[..., 1:] / jnp.maximum(weight, _TINY)[..., None])
+
+
+def edge_velocity(edge_age, params: FilterParams, constraints: EdgeConstraints | None = None):
     """The velocity of the moving edges around each block, from when cells were entered and left.
 
     A moving object's edge reaches a cell at a time that grows along its motion: the event
@@ -544,26 +591,81 @@ def edge_velocity(edge_age, params: FilterParams):
 
     Args:
       edge_age: ``(2, H, W)`` from `edge_events`.
+      constraints: `edge_constraints` of ``edge_age``, if the caller has them already.
     Returns:
       ``(velocity (Hc, Wc, 2) m/s, valid (Hc, Wc) bool)``: valid where the constraints weigh at
       least ``edge_min_events`` and the speed is within (0.5, ``max_speed_mps``) m/s.
     """
-    moments = 0.0
-    for age in edge_age:
-        g, w = _edge_gradients(age, params)
-        gx, gy = g[..., 0], g[..., 1]
-        moments = moments + jnp.stack([w, w * gx * gx, w * gy * gy, w * gx * gy, w * gx, w * gy], -1)
-    moments = _neighbourhood(moments, jax.lax.add, 0.0)
-    weight = moments[..., 0]
-    m = moments / jnp.maximum(weight, _TINY)[..., None]
+    if constraints is None:
+        constraints = edge_constraints(edge_age, params)
+    weight, m = constraints
     ridge = 1e-3  # (s/m)^2: solvable where all constraints share one normal (then v is the normal flow)
-    a, d, c = m[..., 1] + ridge, m[..., 2] + ridge, m[..., 3]
+    a, d, c = m[..., 0] + ridge, m[..., 1] + ridge, m[..., 2]
     det = a * d - c * c
-    vx = (d * m[..., 4] - c * m[..., 5]) / det
-    vy = (a * m[..., 5] - c * m[..., 4]) / det
+    vx = (d * m[..., 3] - c * m[..., 4]) / det
+    vy = (a * m[..., 4] - c * m[..., 3]) / det
     speed = jnp.hypot(vx, vy)
     valid = (weight >= params.edge_min_events) & (speed > 0.5) & (speed < params.max_speed_mps)
     return jnp.stack([vx, vy], -1), valid
+
+
+def _edge_residual(moments, vx, vy):
+    """The relative normal-speed residual ``mean_w (g . v - 1)^2`` of velocities ``v`` against the
+    edge constraints (`EdgeConstraints.moments` ``(..., 5)``, broadcast against ``vx``, ``vy``)."""
+    m = jnp.moveaxis(moments, -1, 0)
+    residual = m[0] * vx * vx + m[1] * vy * vy + 2.0 * m[2] * vx * vy - 2.0 * (m[3] * vx + m[4] * vy) + 1.0
+    return jnp.maximum(residual, 0.0)  # a mean of squares: negative only by float32 rounding
+
+
+def edge_likelihood(particles: Particles, cell, block, cell_mass, constraints: EdgeConstraints, edge_valid, near_velocity, near_mass,
+                    params: FilterParams) -> Particles:
+    """Reweight particles by how well their velocity meets the edge constraints around them.
+
+    The occupancy alone cannot tell the particles inside a car's body apart by velocity (every
+    speed that keeps a particle on the body is confirmed alike), so the slow ones of the first
+    births lingered there for L / dv. The edge-time gradients (`edge_constraints`) measure how
+    fast the moving edges around a block move along their normals, ``g . v = 1``: used as a
+    velocity measurement of the particles, as a radar's Doppler is in the particle DOGM of Nuss
+    et al. (2018), they drop the particles that are too slow or too fast. The particles are
+    tested against the constraints themselves, not against the velocity solved from them: each
+    constraint leaves its tangential component free (the aperture problem), and the solved
+    velocity's tangential part is the noise of the gradients. The residual is relative, ``Q =
+    mean_w (g . v - 1)^2`` (the normal-speed error as a share of the normal speed: edge times
+    are quantised to scan times, so a fast edge's speed is the less certain in m/s), and the
+    likelihood ``floor + exp(-Q / (2 sigma^2))`` (``sigma = edge_likelihood_std``, ``floor =
+    edge_likelihood_floor``: particles survive edges that mislead).
+
+    Where the front of a fast car crosses a block within one scan, the block's fit is made of the
+    flicker of its side face instead and the constraint is wrong; so, as a tracker gates a
+    measurement against its prediction, the constraints of a block apply only where the mean
+    velocity of the particles around it (``near_velocity``) has a residual below
+    ``edge_likelihood_gate`` squared, or where there is too little dynamic mass to say
+    (``near_mass`` at most ``informed_birth_min_mass``: a new object).
+
+    The weights of each cell are renormalised to the cell's mass: the grids are unchanged, only
+    the velocity distribution inside each cell moves.
+
+    Args:
+      particles: `Particles` ``(N,)``; cell, block: ``(N,)`` int32 their flat cells and blocks; cell_mass:
+        ``(H, W)`` what their weights sum to in each cell.
+      constraints: `edge_constraints`; edge_valid: ``(Hc, Wc)`` bool from `edge_velocity`.
+      near_velocity, near_mass: `local_mean_velocity` ``(Hc, Wc, 2)``, ``(Hc, Wc)`` of ``particles``.
+    Returns:
+      the particles with new weights.
+    """
+    grid = params.grid
+    gate = _edge_residual(constraints.moments, near_velocity[..., 0], near_velocity[..., 1]) < params.edge_likelihood_gate**2
+    used = edge_valid & (gate | (near_mass <= params.informed_birth_min_mass))
+    # One gather of the block's constraints and flag per particle (materialised together).
+    per_block = jnp.concatenate([constraints.moments, used[..., None].astype(jnp.float32)], -1).reshape(-1, 6)
+    m = per_block[block]
+    residual = _edge_residual(m[:, :5], particles.vx, particles.vy)
+    likelihood = jnp.where(m[:, 5] > 0, params.edge_likelihood_floor + jnp.exp(-0.5 / params.edge_likelihood_std**2 * residual), 1.0)
+    tested = fusion.materialise(particles.weight * likelihood)  # two consumers: computed once
+    # The cell masses are the persistent dynamic masses (what the weights sum to per cell): one
+    # segment sum instead of two (each scatter over the N particles costs ~5 ms at 2^18 here).
+    to_cell_mass = cell_mass.reshape(-1) / jnp.maximum(jax.ops.segment_sum(tested, cell, grid.num_cells), _TINY)
+    return particles._replace(weight=tested * fusion.materialise(to_cell_mass)[cell])
 
 
 def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=None, near_mass=None,
@@ -655,8 +757,16 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     )
     dynamic_birth = fusion.materialise(post.dynamic_birth)
     edge_age = edge_events(state.edge_age, pred, evidence, dt, params)
-    v_edge, edge_valid = edge_velocity(edge_age, params) if params.edge_velocity else (None, None)
-    near_velocity, near_mass = local_mean_velocity(persistent, pred.cell, params)
+    v_edge = edge_valid = None
+    if params.edge_velocity:
+        constraints = edge_constraints(edge_age, params)
+        v_edge, edge_valid = edge_velocity(edge_age, params, constraints)
+    # The particles' blocks from a cell -> block table: the integer divisions of `block_index`
+    # cost ~0.6 ms per pass over 2^18 particles on a 2-core CPU, and XLA repeated them per consumer.
+    block = jnp.asarray(_cell_block_table(params))[pred.cell]
+    near_velocity, near_mass = local_mean_velocity(persistent, block, params)
+    if uses_edge_likelihood(params):
+        persistent = edge_likelihood(persistent, pred.cell, block, post.dynamic_persistent, constraints, edge_valid, near_velocity, near_mass, params)
     newborn, placed = birth(dynamic_birth, noise, params, near_velocity, near_mass, v_edge, edge_valid)
     placed_birth = jnp.where(placed, dynamic_birth, 0.0)
     unplaced_birth = dynamic_birth - placed_birth

@@ -2,7 +2,8 @@
 
 `FilterParams` is a pytree: the float parameters are leaves (changing them does not recompile a
 jitted step) and the ones that decide what is compiled (grid, particle counts, azimuth bins, the
-no-return policy, the motion radius, the edge velocity and the turn-rate noise) are static
+no-return policy, the motion radius, the edge velocity, the turn-rate noise and the edge
+likelihood's std, whose zero switches it off) are static
 metadata. Pass it to `vmap` with ``in_axes=None``.
 """
 
@@ -17,7 +18,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
-                  "edge_velocity", "turn_rate_noise_rad_per_sqrt_s")
+                  "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,6 +90,14 @@ class FilterParams:
         block that makes its edge velocity valid (> 0).
       edge_min_fit: R^2 a block's plane fit of the event times needs, in [0, 1). Newborn
         particles where the edge velocity is valid are born at it (``informed_birth_std_mps``).
+      edge_likelihood_std (static): the edge constraints as a velocity measurement of the
+        persistent particles (`dogm.edge_likelihood`): the std of a particle's normal-speed
+        error relative to the edges' normal speed (0.15: 15 %); 0 switches it off (the filter
+        from before it, bit for bit).
+      edge_likelihood_floor: the likelihood's floor (>= 0): what a particle that meets no
+        constraint keeps of its weight, relative to one that meets them all (1 + floor).
+      edge_likelihood_gate: a block's constraints apply only where the mean velocity of the
+        particles around it has a relative residual below this (> 0), or there are none.
     """
 
     grid: GridSpec = dataclasses.field(default_factory=GridSpec.paper)
@@ -128,6 +137,9 @@ class FilterParams:
     edge_window_s: float = 0.6
     edge_min_events: float = 3.0
     edge_min_fit: float = 0.5
+    edge_likelihood_std: float = 0.15
+    edge_likelihood_floor: float = 0.1
+    edge_likelihood_gate: float = 0.3
 
     def __post_init__(self):
         # Data fields become tracers inside jit / vmap: they are checked when they hold plain values.
@@ -144,7 +156,8 @@ class FilterParams:
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
-            "edge_min_fit": number(0, 1, hi_open=True),
+            "edge_min_fit": number(0, 1, hi_open=True), "edge_likelihood_std": non_negative,
+            "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
         }, skip_unless_concrete=tuple(f.name for f in dataclasses.fields(self) if f.name not in _STATIC_FIELDS))
         if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
             if self.min_range_m >= self.max_range_m:
@@ -167,23 +180,38 @@ class FilterParams:
         return dataclasses.replace(self, **changes)
 
 
-EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_events", "edge_min_fit")
+LIKELIHOOD_FIELDS = ("edge_likelihood_std", "edge_likelihood_floor", "edge_likelihood_gate")
+EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_events", "edge_min_fit") + LIKELIHOOD_FIELDS
 TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
-# the turn rate with straight-moving particles.
+# the turn rate with straight-moving particles (see `read_stored_fields` for the edge likelihood).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0}
+
+
+def read_stored_fields(fields: dict) -> dict:
+    """The inverse of `stored_fields`: a stored config's fields with the absent ones that matter
+    filled in (`ABSENT_FIELD_VALUES`; and a config with the edge velocity but without the edge
+    likelihood's fields ran the filter from before it, ``edge_likelihood_std = 0``). The others
+    keep their defaults."""
+    fields = {**ABSENT_FIELD_VALUES, **fields}
+    if fields["edge_velocity"] and "edge_likelihood_std" not in fields:
+        fields["edge_likelihood_std"] = 0.0
+    return fields
 
 
 def stored_fields(fields: dict) -> dict:
     """The fields of a `FilterParams` (as ``dataclasses.asdict``) that a stored config keeps:
     without the edge velocity its parameters change nothing and are left out, and so is a zero
     turn-rate noise (the particles then move straight, bit for bit as before the turn rate
-    existed), so a dataset or a run of the filter without them has the config (and the digests)
-    of one from before they existed. `ABSENT_FIELD_VALUES` reads such a config back."""
+    existed) and, with a zero ``edge_likelihood_std``, the edge likelihood's fields, so a dataset
+    or a run of the filter without them has the config (and the digests) of one from before they
+    existed. `read_stored_fields` reads such a config back."""
     left_out = () if fields.get("edge_velocity", True) else EDGE_FIELDS
     if fields.get("turn_rate_noise_rad_per_sqrt_s", 0.0) == 0.0:
         left_out += TURN_FIELDS
+    if fields.get("edge_likelihood_std", 0.0) == 0.0:
+        left_out += LIKELIHOOD_FIELDS
     return {name: value for name, value in fields.items() if name not in left_out}
 
 

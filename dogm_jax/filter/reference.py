@@ -96,6 +96,12 @@ def edge_velocity(edge_age, params: FilterParams):
     """``(velocity (Hc, Wc, 2), valid (Hc, Wc))`` from the event ages ``(2, H, W)``: per block a plane
     fit of the event times, then the normal-flow constraints ``v . g = 1`` of a block's 3 x 3
     neighbourhood solved by least squares (see `dogm.edge_velocity`)."""
+    velocity, valid, _ = _edge_fit(edge_age, params)
+    return velocity, valid
+
+
+def _edge_fit(edge_age, params: FilterParams):
+    """`edge_velocity` and the constraints' weighted means ``(Hc, Wc, 5)`` of gx^2, gy^2, gx gy, gx, gy."""
     b, _, _ = motion_blocks(params)
     res = f32(params.grid.resolution_m)
     x = np.broadcast_to(-res * (np.arange(params.grid.rows, dtype=f32)[:, None] % b), params.grid.shape)
@@ -119,13 +125,14 @@ def edge_velocity(edge_age, params: FilterParams):
         constraints = constraints + np.stack([wb, wb * gx * gx, wb * gy * gy, wb * gx * gy, wb * gx, wb * gy], -1)
     constraints = _window(constraints.astype(f32), 1, np.sum)
     weight = constraints[..., 0]
-    _, a, d, c, bx, by = np.moveaxis(constraints / np.maximum(weight, f32(1e-12))[..., None], -1, 0)
+    moments = (constraints / np.maximum(weight, f32(1e-12))[..., None])[..., 1:]
+    a, d, c, bx, by = np.moveaxis(moments, -1, 0)
     a, d = a + f32(1e-3), d + f32(1e-3)
     det = a * d - c * c
     vx, vy = (d * bx - c * by) / det, (a * by - c * bx) / det
     speed = np.hypot(vx, vy)
     valid = (weight >= params.edge_min_events) & (speed > 0.5) & (speed < params.max_speed_mps)
-    return np.stack([vx, vy], -1).astype(f32), valid
+    return np.stack([vx, vy], -1).astype(f32), valid, moments
 
 
 def systematic_indices(weights, num_samples, u0):
@@ -220,14 +227,29 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     dynamic_birth = new_dynamic - dynamic * explained_per_mass
     persistent_weight = weight * (cap * (confirmed + explained_per_mass)).reshape(-1)[cell]
     block = block_index(cell, params)
-    v_edge, edge_valid = edge_velocity(edge_age, params) if params.edge_velocity else (None, None)
+    v_edge, edge_valid, edge_moments = _edge_fit(edge_age, params) if params.edge_velocity else (None, None, None)
 
-    # --- local velocity of the persistent particles (informed birth) ---
+    # --- local velocity of the persistent particles (informed birth, the edge likelihood's gate) ---
     sums = np.stack([np.bincount(block, weights=w, minlength=hc * wc) for w in
                      (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0))], -1)
     sums = _window(sums.astype(f32).reshape(hc, wc, 3), 1, np.sum)
     near_mass = sums[..., 0]
     near_velocity = sums[..., 1:] / np.maximum(near_mass, f32(1e-12))[..., None]
+
+    if params.edge_velocity and params.edge_likelihood_std > 0:
+        # --- edge likelihood: the persistent particles tested against the edges' normal speeds ---
+        def residual(m, vx_, vy_):
+            gxx, gyy, gxy, gx, gy = np.moveaxis(m, -1, 0)
+            return np.maximum(gxx * vx_ * vx_ + gyy * vy_ * vy_ + 2 * gxy * vx_ * vy_ - 2 * (gx * vx_ + gy * vy_) + 1, 0)
+
+        gate = residual(edge_moments, near_velocity[..., 0], near_velocity[..., 1]) < f32(params.edge_likelihood_gate) ** 2
+        used = (edge_valid & (gate | (near_mass <= params.informed_birth_min_mass))).reshape(-1)[block]
+        pvx, pvy = np.where(alive, vx, 0), np.where(alive, vy, 0)
+        q = residual(edge_moments.reshape(-1, 5)[block], pvx, pvy)
+        likelihood = np.where(used, f32(params.edge_likelihood_floor) + np.exp(-q / (2 * f32(params.edge_likelihood_std) ** 2)), 1)
+        cell_mass = np.bincount(cell, weights=persistent_weight, minlength=num_cells)
+        cell_tested = np.bincount(cell, weights=persistent_weight * likelihood, minlength=num_cells)
+        persistent_weight = (persistent_weight * likelihood * (cell_mass / np.maximum(cell_tested, 1e-12))[cell]).astype(f32)
 
     # --- birth ---
     flat_birth = dynamic_birth.reshape(-1)
