@@ -88,6 +88,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dogm_jax.checks import check_shape
 from dogm_jax.filter import fusion
@@ -344,17 +345,10 @@ def block_index(cell, params: FilterParams):
     return (cell // cols // b) * wc + (cell % cols) // b
 
 
-def _cell_block_table(params: FilterParams):
-    """``(H * W,)`` int32 numpy: `block_index` of every flat cell (a trace-time constant)."""
-    return _block_table(params.grid, params.motion_radius_m)  # the static fields it depends on
-
-
-@functools.lru_cache(maxsize=8)
-def _block_table(grid, motion_radius_m):
-    import numpy as np
-    b = max(int(round(motion_radius_m / grid.resolution_m)), 1)
-    cell = np.arange(grid.num_cells)
-    return ((cell // grid.cols // b) * -(-grid.cols // b) + (cell % grid.cols) // b).astype(np.int32)
+def _cell_block_table(params: FilterParams) -> np.ndarray:
+    """``(H * W,)`` int32: `block_index` of every flat cell, computed in NumPy at trace time (it
+    depends on static fields only) and embedded in the compiled step as a constant."""
+    return np.asarray(block_index(np.arange(params.grid.num_cells), params), np.int32)
 
 
 def _block_max(values, params: FilterParams):

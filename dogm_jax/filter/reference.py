@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from dogm_jax.filter import sensor
-from dogm_jax.filter.dogm import _NEVER_S, FilterState, Particles, StepNoise, block_index, motion_blocks
+from dogm_jax.filter.dogm import _NEVER_S, FilterState, Particles, StepNoise, block_index, motion_blocks, uses_edge_likelihood
 from dogm_jax.filter.params import FilterParams
 
 f32 = np.float32
@@ -236,7 +236,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     near_mass = sums[..., 0]
     near_velocity = sums[..., 1:] / np.maximum(near_mass, f32(1e-12))[..., None]
 
-    if params.edge_velocity and params.edge_likelihood_std > 0:
+    if uses_edge_likelihood(params):
         # --- edge likelihood: the persistent particles tested against the edges' normal speeds ---
         def residual(m, vx_, vy_):
             gxx, gyy, gxy, gx, gy = np.moveaxis(m, -1, 0)
