@@ -168,10 +168,11 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
 # they are met with a margin (receding, oncoming, crossing beside a moving ego); the crossing car
 # seen by a static ego (which meets them, by less than a seed's spread), the approach scene's
 # crossing car and the turning car (a constant-velocity particle model lags the turn) are held
-# near what was measured. Measured (seeds 0-2, m/s, error / per-cell error after 2 s; without the
-# edge likelihood in brackets, from the README): away 0.06 / 0.39, toward 0.38 / 0.54, turning
-# 1.80 / 1.90, crossing beside a moving ego 0.41 / 0.49 (0.42 / 0.70), crossing seen by a static
-# ego 0.45 / 0.56 (0.85 / 1.01), the approach scene's crossing car 0.78 / 0.92 (1.25 / 1.51).
+# near what was measured. Measured (seeds 0-2, m/s, error / per-cell error after 2 s, jax 0.10.2;
+# without the edge likelihood in brackets, from the README): away 0.07 / 0.37, toward 0.39 /
+# 0.55, turning 1.81 / 1.91, crossing beside a moving ego 0.39 / 0.52 (0.42 / 0.70), crossing seen
+# by a static ego 0.29 / 0.44 (0.85 / 1.01), the approach scene's crossing car 0.71 / 0.81 (1.25 /
+# 1.51). jax 0.12.1 (Python 3.12) gave 0.43, 0.37 and 0.59 for the last three (the seeds' chaos).
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [

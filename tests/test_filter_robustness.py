@@ -220,6 +220,25 @@ def _hlo_fusions_with(op: str, fn, *args) -> int:
     return sum(1 for body in bodies if f" {op}(" in body and " gather(" in body)
 
 
+def test_materialise_index_returns_every_index_below_its_bound_exactly():
+    small = jnp.array([0, 1, 2, 359_999, 2**24 - 2, 2**24 - 1], jnp.int32)
+    # Above 2^24 (more cells than float32 holds integers exactly): through two halves.
+    large = jnp.array([0, 1, 2**24 - 1, 2**24, 2**24 + 1, 123_456_789, 2**31 - 1], jnp.int32)
+    for index, bound in ((small, 2**24), (large, 2**31)):
+        for out in (jax.jit(lambda i: fusion.materialise_index(i, bound))(index), jax.vmap(lambda i: fusion.materialise_index(i, bound))(index)):
+            assert out.dtype == jnp.int32
+            np.testing.assert_array_equal(np.asarray(out), np.asarray(index))
+    with pytest.raises(TypeError, match="integer"):
+        fusion.materialise_index(index.astype(jnp.float32), bound)
+    # Kept out of its consumers: an index computed with sines is not recomputed in the gather.
+    cells = jnp.zeros((360_000,), jnp.float32)
+    positions = jnp.zeros((2**18,), jnp.float32)
+    to_index = lambda x: (jnp.abs(jnp.sin(x)) * 1000.0).astype(jnp.int32)
+    assert _hlo_fusions_with("sine", lambda c, x: c[to_index(x)], cells, positions) >= 1
+    assert _hlo_fusions_with("sine", lambda c, x: c[fusion.materialise_index(to_index(x), 1001)], cells, positions) == 0
+    assert _hlo_fusions_with("sine", lambda c, x: c[fusion.materialise_index(to_index(x), 2**25)], cells, positions) == 0
+
+
 def test_materialise_returns_its_input_and_keeps_per_cell_work_out_of_per_particle_gathers():
     values = jnp.array([[jnp.nan, -2.0, 0.0, -0.0], [jnp.inf, -jnp.inf, 1.2e-38, -7.25]], jnp.float32)
     for out in (jax.jit(fusion.materialise)(values), jax.vmap(fusion.materialise)(values)):

@@ -278,7 +278,9 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
     cell, inside = grid.flat_index(jnp.stack([jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)], -1))
     alive = live & finite & inside
     zero = jnp.float32(0.0)
-    cell = jnp.where(alive, cell, 0)
+    # Materialised: the cell index feeds about ten gathers and segment sums over the particles,
+    # and each recomputed it from the positions in its scalar loop (`fusion`).
+    cell = fusion.materialise_index(jnp.where(alive, cell, 0), grid.num_cells)
     weight = jnp.where(alive, p.weight * keep, zero)
     previous_dynamic = keep * state.dynamic
     if occupied_evidence is not None:
@@ -508,30 +510,37 @@ def edge_events(previous_age, pred: Prediction, evidence: Evidence, dt, params: 
 
 def _edge_gradients(age, params: FilterParams):
     """Per block, the least-squares plane ``t = a + g . p`` through the times ``t = -age`` of the
-    recent events (younger than ``edge_window_s``) at cell centres ``p``.
+    recent events (younger than ``edge_window_s``) at cell centres ``p``, for each kind of event.
 
     Args:
-      age: ``(H, W)`` seconds since each cell's last event of one kind.
+      age: ``(K, H, W)`` seconds since each cell's last event of each of K kinds.
     Returns:
-      ``(g (Hc, Wc, 2) s/m in the grid frame, weight (Hc, Wc))``: weight = events x R^2 of the
-      fit where the fit is valid (at least ``edge_min_events`` events, two event times, R^2 above
-      ``edge_min_fit``, a front slower than ``max_speed_mps``), else 0.
+      ``(g (K, Hc, Wc, 2) s/m in the grid frame, weight (K, Hc, Wc))``: weight = events x R^2 of
+      the fit where the fit is valid (at least ``edge_min_events`` events, two event times, R^2
+      above ``edge_min_fit``, a front slower than ``max_speed_mps``), else 0.
     """
     b, hc, wc = motion_blocks(params)
-    rows, cols = params.grid.shape
+    kinds, rows, cols = age.shape
     res = params.grid.resolution_m
     recent = age < params.edge_window_s
     t = jnp.where(recent, -age, 0.0)  # event times relative to now (s)
-    per_cell = jnp.stack([recent.astype(jnp.float32), t, t * t])  # (3, H, W)
-    blocks = jnp.pad(per_cell, ((0, 0), (0, hc * b - rows), (0, wc * b - cols))).reshape(3, hc, b, wc, b)
-    # The moments sum w t^k x^p y^q over a block separate in x and y: one contraction with the
-    # vectors (1, x, x^2) and (1, y, y^2) of the positions inside a block gives them all from
-    # three per-cell arrays (ten per-cell products cost about three times as much time here). Positions
+    per_cell = jnp.stack([recent.astype(jnp.float32), t, t * t], 1)  # (K, 3, H, W)
+    per_cell = jnp.pad(per_cell, ((0, 0), (0, 0), (0, hc * b - rows), (0, wc * b - cols)))
+    # The moments sum w t^k x^p y^q over a block separate in x and y: contractions with the
+    # vectors (1, x, x^2) and (1, y, y^2) of the positions inside a block give them all from
+    # three per-cell arrays (ten per-cell products cost about three times as much time here).
+    # Two stages of weighted slice sums, each one fused pass: over the b columns of a block,
+    # then over the b rows of what is left (a tenth of the size). As one `einsum` over both, XLA
+    # made a transposed copy of the per-cell arrays first (~1.5 ms per kind here). Positions
     # inside the block (metres; grid x falls with the row, y with the column) are small numbers,
     # so the float32 moments lose nothing to cancellation.
     offsets = -res * jnp.arange(b, dtype=jnp.float32)
     powers = jnp.stack([jnp.ones_like(offsets), offsets, offsets * offsets])  # (3, b)
-    m3 = jnp.einsum("khiwj,pi,qj->hwkpq", blocks, powers, powers)  # (Hc, Wc, t^k, x^p, y^q)
+    per_cell = per_cell.reshape(kinds, 3, hc * b, wc, b)
+    by_columns = jnp.stack([sum(powers[q, j] * per_cell[..., j] for j in range(b)) for q in range(3)], -1)
+    by_columns = by_columns.reshape(kinds, 3, hc, b, wc, 3)
+    m3 = jnp.stack([sum(powers[p, i] * by_columns[:, :, :, i] for i in range(b)) for p in range(3)], -2)
+    m3 = jnp.moveaxis(m3, 1, -3)  # (K, Hc, Wc, t^k, x^p, y^q)
     sums = jnp.stack([m3[..., 0, 0, 0], m3[..., 0, 1, 0], m3[..., 0, 0, 1], m3[..., 1, 0, 0], m3[..., 0, 2, 0],
                       m3[..., 0, 0, 2], m3[..., 0, 1, 1], m3[..., 1, 1, 0], m3[..., 1, 0, 1], m3[..., 2, 0, 0]], -1)
     n = sums[..., 0]
@@ -561,11 +570,9 @@ class EdgeConstraints(NamedTuple):
 def edge_constraints(edge_age, params: FilterParams) -> EdgeConstraints:
     """The edge-time gradients of a block's neighbourhood, arrivals and departures together, as
     the moments of their constraints ``g . v = 1`` (``edge_age`` ``(2, H, W)``, `edge_events`)."""
-    moments = 0.0
-    for age in edge_age:
-        g, w = _edge_gradients(age, params)
-        gx, gy = g[..., 0], g[..., 1]
-        moments = moments + jnp.stack([w, w * gx * gx, w * gy * gy, w * gx * gy, w * gx, w * gy], -1)
+    g, w = _edge_gradients(edge_age, params)
+    gx, gy = g[..., 0], g[..., 1]
+    moments = jnp.sum(jnp.stack([w, w * gx * gx, w * gy * gy, w * gx * gy, w * gx, w * gy], -1), 0)
     moments = _neighbourhood(moments, jax.lax.add, 0.0)
     weight = moments[..., 0]
     return EdgeConstraints(weight, moments[..., 1:] / jnp.maximum(weight, _TINY)[..., None])
@@ -650,8 +657,10 @@ def edge_likelihood(particles: Particles, cell, block, cell_mass, constraints: E
     grid = params.grid
     gate = _edge_residual(constraints.moments, near_velocity[..., 0], near_velocity[..., 1]) < params.edge_likelihood_gate**2
     used = edge_valid & (gate | (near_mass <= params.informed_birth_min_mass))
-    # One gather of the block's constraints and flag per particle (materialised together).
-    per_block = jnp.concatenate([constraints.moments, used[..., None].astype(jnp.float32)], -1).reshape(-1, 6)
+    # One gather of the block's constraints and flag per particle, from a materialised table:
+    # fused into the gather, the neighbourhood sums, the plane fits and the gate behind it were
+    # recomputed for each particle (`fusion`).
+    per_block = fusion.materialise(jnp.concatenate([constraints.moments, used[..., None].astype(jnp.float32)], -1).reshape(-1, 6))
     m = per_block[block]
     residual = _edge_residual(m[:, :5], particles.vx, particles.vy)
     likelihood = jnp.where(m[:, 5] > 0, params.edge_likelihood_floor + jnp.exp(-0.5 / params.edge_likelihood_std**2 * residual), 1.0)
@@ -694,13 +703,21 @@ def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=N
     y = center[:, 1] + (0.5 - noise.birth_offset[:, 1]) * grid.resolution_m
     v = noise.birth_velocity * params.birth_velocity_std_mps
     block = block_index(cell, params)
+    # What the newborns read of their blocks, in one gather from a materialised table (fused
+    # into the gathers, the neighbourhood sums behind it were recomputed per newborn: `fusion`).
+    columns = []
     if near_velocity is not None:
-        informed = (jnp.arange(cell.shape[0]) % 2 == 1) & (near_mass.reshape(-1)[block] > params.informed_birth_min_mass)
-        v_near = near_velocity.reshape(-1, 2)[block] + noise.birth_velocity * params.informed_birth_std_mps
+        columns += [near_velocity.reshape(-1, 2), near_mass.reshape(-1, 1)]
+    if edge_velocity_blocks is not None:
+        columns += [edge_velocity_blocks.reshape(-1, 2), edge_valid.reshape(-1, 1).astype(jnp.float32)]
+    per_newborn = fusion.materialise(jnp.concatenate(columns, -1))[block] if columns else None
+    if near_velocity is not None:
+        informed = (jnp.arange(cell.shape[0]) % 2 == 1) & (per_newborn[:, 2] > params.informed_birth_min_mass)
+        v_near = per_newborn[:, :2] + noise.birth_velocity * params.informed_birth_std_mps
         v = jnp.where(informed[:, None], v_near, v)
     if edge_velocity_blocks is not None:
-        from_edges = edge_valid.reshape(-1)[block]
-        v_edge = edge_velocity_blocks.reshape(-1, 2)[block] + noise.birth_velocity * params.informed_birth_std_mps
+        from_edges = per_newborn[:, -1] > 0
+        v_edge = per_newborn[:, -3:-1] + noise.birth_velocity * params.informed_birth_std_mps
         v = jnp.where(from_edges[:, None], v_edge, v)
     speed = jnp.hypot(v[:, 0], v[:, 1])
     v = v * jnp.minimum(1.0, params.max_speed_mps / jnp.maximum(speed, _TINY))[:, None]

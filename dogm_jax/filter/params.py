@@ -71,7 +71,9 @@ class FilterParams:
         measurement) reaches, and the neighbourhood of the informed birth.
       motion_conflict_low / motion_conflict_high: conflict below ``low`` is no motion (object
         edges flicker weakly); at ``high`` the evidence is full.
-      motion_memory_s: time constant with which motion evidence is forgotten (> 0).
+      motion_memory_s: time constant with which motion evidence is forgotten (> 0). 1 s raises
+        the share of a crossing car's cells that are dynamic-dominant after 1 s by 0.04-0.09,
+        but its speed errors moved within the seeds' spread, either way (README), so 0.5 s stays.
       vacancy_check: in [0, 1]; particles that leave a cell the scan still measures occupied lose
         this share of the weight the contradiction accounts for (1: all of it).
       vacancy_threshold: in [0, 1); a cell counts as vacated only where more than this share of

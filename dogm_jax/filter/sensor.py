@@ -177,9 +177,11 @@ def inverse_sensor_model(points, mask, sensor_pose, params: FilterParams):
     cx, cy = grid.cell_centers()
     dx, dy = cx - sensor_xy[0], cy - sensor_xy[1]
     cell_range = jnp.hypot(dx, dy)  # (H, W)
-    cell_bin = azimuth_bin(dx, dy, num_bins)
-    # One gather of a (bins, 3) table: three gathers would each recompute every cell's azimuth.
-    bin_table = jnp.stack([jnp.where(has_hit, r_hit, 0.0), has_hit.astype(jnp.float32), r_reach], -1)
+    # The cells' bins and the (bins, 3) table, both materialised before the one gather: XLA's CPU
+    # gather is a scalar loop, and fused into it the polynomial azimuth and the table's
+    # producers ran inside that loop (6.5 ms of a step; now a vectorised pass, ~1 ms, and a plain gather, ~1.7).
+    cell_bin = fusion.materialise_index(azimuth_bin(dx, dy, num_bins), num_bins)
+    bin_table = fusion.materialise(jnp.stack([jnp.where(has_hit, r_hit, 0.0), has_hit.astype(jnp.float32), r_reach], -1))
     cell_hit, cell_has_hit, cell_reach = jnp.moveaxis(fusion.materialise(bin_table[cell_bin]), -1, 0)
     cell_has_hit = cell_has_hit > 0.5
 
