@@ -142,8 +142,8 @@ CHECK_LIDAR = LidarSpec(num_rings=32, num_azimuth=1084, max_range_m=60.0)
 
 # The velocity figures are means over these seeds: a particle filter's path is chaotic, so one
 # seed's error after 2 s moves by up to +-0.3 m/s with float32 rounding (another jax version, a
-# changed fusion); the mean of three moves far less.
-SEEDS = (0, 1, 2)
+# changed fusion); the mean of six moves far less (of three, up to +-0.2).
+SEEDS = (0, 1, 2, 3, 4, 5)
 
 
 @pytest.fixture(scope="module")
@@ -159,7 +159,7 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
     parked = float(np.nanmin(result.parked_static_share_1s))
     print(f"ego {ego_speed} m/s: static-object cells with D > 0.5, worst frame {worst:.3f}; parked car cells observed "
           f">= 1 s static-dominant {parked:.2f}; free-dominant cells measured occupied {result.free_inside_measured.max():.0f}")
-    assert worst < 0.02  # 0.003 / 0.014 measured (0.043 / 0.026 before the vacancy check and motion evidence)
+    assert worst < 0.02  # 0.007 / 0.015 measured (0.003 / 0.014 before the vacancy's motion gate; 0.043 / 0.026 before the vacancy check and motion evidence)
     assert parked >= 0.95
     assert result.free_inside_measured.max() == 0
 
@@ -168,20 +168,23 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
 # they are met with a margin (receding, oncoming, crossing beside a moving ego); the crossing car
 # seen by a static ego (which meets them, by less than a seed's spread), the approach scene's
 # crossing car and the turning car (a constant-velocity particle model lags the turn) are held
-# near what was measured. Measured (seeds 0-2, m/s, error / per-cell error after 2 s, jax 0.10.2;
-# without the edge likelihood in brackets, from the README): away 0.07 / 0.37, toward 0.39 /
-# 0.55, turning 1.81 / 1.91, crossing beside a moving ego 0.39 / 0.52 (0.42 / 0.70), crossing seen
-# by a static ego 0.29 / 0.44 (0.85 / 1.01), the approach scene's crossing car 0.71 / 0.81 (1.25 /
-# 1.51). jax 0.12.1 (Python 3.12) gave 0.43, 0.37 and 0.59 for the last three (the seeds' chaos).
+# near what was measured. Measured (seeds 0-5; error / per-cell error after 2 s in m/s,
+# dynamic-dominant share after 1 s; jax 0.10.2, then jax 0.12.1 where it differs by more than
+# 0.02): away 0.08 / 0.40, 1.00; toward 0.39 / 0.56, 1.00; turning 1.82 / 1.94, 1.00; crossing
+# beside a moving ego 0.40 / 0.56, 0.87 (0.46 / 0.63); crossing seen by a static ego 0.38 / 0.54,
+# 0.96 (0.33 / 0.50, 0.95); the approach scene's crossing car 0.75 / 0.87, 1.00 (0.76 / 0.94).
+# Before the vacancy's motion gate and the 1 s motion memory (jax 0.10.2, seeds 0-5): crossing
+# beside a moving ego 0.42 / 0.54, 0.73; seen by a static ego 0.33 / 0.51, 0.71; the approach
+# scene 0.86 / 0.98, 0.47 (README).
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [
         ("away 12 m/s, ego 5 m/s", synthetic.vehicle_scene("away", 12.0, 5.0), 0.9, 0.5, 1.0),
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
-        ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.85, 2.1, 2.2),
-        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.7, 0.5, 1.0),
-        ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.65, 0.6, 1.0),
-        ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.4, 1.1, 1.2),
+        ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 2.1, 2.2),
+        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.8, 0.5, 1.0),
+        ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.9, 0.6, 1.0),
+        ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.9, 1.0, 1.2),
     ],
 )
 def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s,
@@ -243,8 +246,9 @@ def test_a_turn_rate_state_tracks_a_turning_car(check_params):
     """With coordinated-turn particles (each turns its velocity at a rate of its own, a random
     walk) the turning car's velocity lags the turn far less than with straight-moving ones
     (1.78 m/s after 2 s, the test above), and with the edge likelihood picking the right turn
-    rates it meets the issue's targets. Measured with seeds 0-2: 0.44 m/s, per cell 0.80 (1.00 /
-    1.19 with seed 0 before the edge likelihood); asserted below 0.6 / 1.0, a seed's spread above.
+    rates it meets the issue's targets. Measured with seeds 0-5: 0.48 m/s, per cell 0.85 (jax
+    0.10.2; 0.44 / 0.84 with jax 0.12.1; 1.00 / 1.19 with seed 0 before the edge likelihood);
+    asserted below 0.6 / 1.0.
     Off by default: it costs the straight cars (README)."""
     params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5)
     results = [check_scene(params, synthetic.vehicle_scene("turning", 7.0, 0.0), lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]

@@ -14,7 +14,9 @@ ones worse) and carry the dynamic mass into the cells they reach (``D_p = segmen
 capped at 1); incoming dynamic mass displaces F and S proportionally. The net dynamic mass that
 clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes *vacated* unknown mass, which
 the measurement resolves: free where the scan sees free space, static where it still sees occupancy
-(the mass had not moved). Particles that leave a cell the scan still measures occupied are
+(the mass had not moved), except for the share ``vacancy_motion_gate * M`` of it where there is
+motion evidence M (below), which is born like occupancy out of unknown space: along a car's
+sliding side face, the next part of the car takes the place of the mass that moved on. Particles that leave a cell the scan still measures occupied are
 penalised (``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
 drives up, moves like an object to the particles but leaves occupancy behind. Particles that leave
 the grid, or become non-finite, die (weight 0) and are counted.
@@ -28,7 +30,8 @@ had none is *born* instead of discarded:
     D+ = [D_p (1 - m_F) + (beta U'_p + gamma F_p) m_O] / (1 - K)
     U+ = [U_p m_U] / (1 - K)
 
-with ``V_p`` the vacated and ``U'_p = U_p - V_p`` the other unknown mass, ``gamma =
+with ``V_p`` the vacated mass that returns static (``(1 - vacancy_motion_gate M)`` of it) and
+``U'_p = U_p - V_p`` the other unknown mass, ``gamma =
 appearance_dynamic_fraction`` (occupancy appearing in predicted free space is what a moving object
 does) and ``beta = beta_0 + (gamma - beta_0) M``: occupancy out of unknown space is born mostly
 static (``beta_0 = unknown_birth_dynamic_fraction``) unless there is *motion evidence* M near the
@@ -288,7 +291,7 @@ def predict(state: FilterState, dt, noise: StepNoise, params: FilterParams, occu
         # still measures that cell occupied did not really leave: a static object's edge swept by
         # a shadow or revealed by the ego's motion looks like motion to the particles. Those
         # particles lose the share of their weight that the contradiction accounts for, and the
-        # mass stays in its cell (as vacated mass, re-observed as static in `update`). Only a
+        # mass stays in its cell (as vacated mass, which `update` resolves). Only a
         # clear vacancy counts (more than ``vacancy_threshold`` of the cell's mass gone): the
         # cells inside a moving car exchange particles, and their sampling noise is no evidence.
         source_cell, _ = grid.flat_index(jnp.stack([p.x, p.y], -1))
@@ -427,10 +430,15 @@ def update(pred: Prediction, evidence: Evidence, motion, params: FilterParams) -
     norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)
     confirmed = (1.0 - m_free) * norm  # what happens to S and D masses
     new_occupancy = m_occ * norm
-    # Vacated mass re-observed occupied had not moved: it returns as static.
-    fresh_unknown = pred.unknown - pred.vacated
+    # Vacated mass re-observed occupied had not moved: it returns as static; except where there
+    # is motion evidence, which says that the next part of a moving object may have taken its
+    # place (a car's sliding side face: every cell along it stays occupied while its dynamic
+    # mass moves on, and returning that as static turned the face static from its rear). That
+    # share is new occupancy out of unknown space, born dynamic in share beta.
+    vacated = pred.vacated * (1.0 - params.vacancy_motion_gate * blocks_to_cells(motion, params))
+    fresh_unknown = pred.unknown - vacated
     new_dynamic = (beta * fresh_unknown + gamma * pred.free) * new_occupancy
-    new_static = ((1.0 - beta) * fresh_unknown + pred.vacated + (1.0 - gamma) * pred.free) * new_occupancy
+    new_static = ((1.0 - beta) * fresh_unknown + vacated + (1.0 - gamma) * pred.free) * new_occupancy
     # Where particles predicted dynamic mass, they explain most of the new dynamic mass (share
     # rho = D_p / (D_p + p_B (1 - D_p))) and are scaled up; only the rest is born. This
     # multiplicative reweighting is what concentrates the particles on the right velocities.

@@ -71,14 +71,20 @@ class FilterParams:
         measurement) reaches, and the neighbourhood of the informed birth.
       motion_conflict_low / motion_conflict_high: conflict below ``low`` is no motion (object
         edges flicker weakly); at ``high`` the evidence is full.
-      motion_memory_s: time constant with which motion evidence is forgotten (> 0). 1 s raises
-        the share of a crossing car's cells that are dynamic-dominant after 1 s by 0.04-0.09,
-        but its speed errors moved within the seeds' spread, either way (README), so 0.5 s stays.
+      motion_memory_s: time constant with which motion evidence is forgotten (> 0). 1 s: a
+        car's sliding side face keeps the evidence its front made along its whole length (with
+        ``vacancy_motion_gate``; 0.5 s, the value before it, forgot it behind a crossing car's
+        front half).
       vacancy_check: in [0, 1]; particles that leave a cell the scan still measures occupied lose
         this share of the weight the contradiction accounts for (1: all of it).
       vacancy_threshold: in [0, 1); a cell counts as vacated only where more than this share of
         its dynamic mass left (net of what moved in), so the particle exchange inside a moving
         vehicle does not count.
+      vacancy_motion_gate: in [0, 1]; where there is motion evidence M, this share of M of the
+        vacated mass re-observed occupied is treated as new occupancy out of unknown space (born
+        dynamic in share beta) instead of returning as static: along a car's sliding side face
+        the mass that moved on is replaced by the next part of the same car, not by a static
+        object. 0: all of it returns static (the filter before the gate).
       birth_probability: p_B of the particle DOGM (Nuss et al.): the share of new dynamic mass
         that persistent particles in a cell leave to newborn ones, in (0, 1).
 
@@ -129,10 +135,11 @@ class FilterParams:
     motion_radius_m: float = 1.0
     motion_conflict_low: float = 0.2
     motion_conflict_high: float = 0.5
-    motion_memory_s: float = 0.5
+    motion_memory_s: float = 1.0
     appearance_dynamic_fraction: float = 0.9
     vacancy_check: float = 1.0
     vacancy_threshold: float = 0.5
+    vacancy_motion_gate: float = 1.0
     birth_probability: float = 0.02
     edge_velocity: bool = True
     edge_event_mass: float = 0.3
@@ -157,6 +164,7 @@ class FilterParams:
             "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
+            "vacancy_motion_gate": fraction,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
             "edge_min_fit": number(0, 1, hi_open=True), "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
@@ -187,8 +195,9 @@ EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_ev
 TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
-# the turn rate with straight-moving particles (see `read_stored_fields` for the edge likelihood).
-ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0}
+# the turn rate with straight-moving particles, and those from before the vacancy's motion gate
+# without it (see `read_stored_fields` for the edge likelihood).
+ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_motion_gate": 0.0}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -206,7 +215,8 @@ def stored_fields(fields: dict) -> dict:
     """The fields of a `FilterParams` (as ``dataclasses.asdict``) that a stored config keeps:
     without the edge velocity its parameters change nothing and are left out, and so is a zero
     turn-rate noise (the particles then move straight, bit for bit as before the turn rate
-    existed) and, with a zero ``edge_likelihood_std``, the edge likelihood's fields, so a dataset
+    existed), a zero ``vacancy_motion_gate`` and, with a zero ``edge_likelihood_std``, the edge
+    likelihood's fields, so a dataset
     or a run of the filter without them has the config (and the digests) of one from before they
     existed. `read_stored_fields` reads such a config back."""
     left_out = () if fields.get("edge_velocity", True) else EDGE_FIELDS
@@ -214,6 +224,8 @@ def stored_fields(fields: dict) -> dict:
         left_out += TURN_FIELDS
     if fields.get("edge_likelihood_std", 0.0) == 0.0:
         left_out += LIKELIHOOD_FIELDS
+    if fields.get("vacancy_motion_gate", 0.0) == 0.0:
+        left_out += ("vacancy_motion_gate",)
     return {name: value for name, value in fields.items() if name not in left_out}
 
 

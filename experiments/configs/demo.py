@@ -21,10 +21,10 @@ TRAIN_SCENES = 120
 
 def get_config() -> ExperimentConfig:
     base = quick.get_config()
-    # The filter without the edge velocity (added after the demo's README figures were measured):
-    # the README's demo numbers come from datasets built so.
+    # The filter of the demo's README figures (`quick.FILTER_OF_COMMITTED_RESULTS`): the README's
+    # demo numbers come from datasets built so.
     data = dataclasses.replace(base.data, name="demo", num_train_scenes=TRAIN_SCENES,
-                               filter=base.data.filter.replace(edge_velocity=False))
+                               filter=base.data.filter.replace(**quick.FILTER_OF_COMMITTED_RESULTS))
     return dataclasses.replace(base, data=data,
                                train=dataclasses.replace(base.train, augment_mirror=True),
                                dataset_dir="out/datasets/demo")

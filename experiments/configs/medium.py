@@ -21,11 +21,11 @@ ogm_model = quick.ogm_model
 
 def get_config():
     config = quick.get_config()
-    # The filter without the edge velocity (added after the study): the committed units of
+    # The filter of the study (`quick.FILTER_OF_COMMITTED_RESULTS`): the committed units of
     # experiments/results/medium were computed on datasets built so, and stay valid only so.
     data = dataclasses.replace(config.data, name="medium", sim=dataclasses.replace(config.data.sim, duration_s=12.0),
                                num_train_scenes=160, num_val_scenes=40, num_test_scenes=40,
-                               filter=config.data.filter.replace(edge_velocity=False))
+                               filter=config.data.filter.replace(**quick.FILTER_OF_COMMITTED_RESULTS))
     train = dataclasses.replace(config.train, epochs=6, max_steps=480, checkpoint_every_steps=200)
     return dataclasses.replace(config, data=data, train=train, dataset_dir="out/datasets/medium")
 
