@@ -161,18 +161,18 @@ def test_a_config_from_before_the_edge_likelihood_reads_back_without_it():
     assert config_from_json(stored_off).filter.edge_likelihood_std == 0.0
 
 
-def test_a_config_without_the_vacancy_motion_gate_keeps_the_digests_of_before_it():
-    """A zero ``vacancy_motion_gate`` (the filter from before it) is left out of a stored config,
+def test_a_config_without_the_vacancy_arrival_gate_keeps_the_digests_of_before_it():
+    """A zero ``vacancy_arrival_gate`` (the filter from before it) is left out of a stored config,
     and a stored config without it (every dataset built before it) reads back with it off; the
     demo and the medium study pin the filter of their committed results, so they store what they
     stored before the gate and the 1 s motion memory became the defaults."""
     from dogm_jax.data.build import BuildConfig, config_from_json
     from experiments.configs import demo, medium
     on = BuildConfig()
-    off = dataclasses.replace(on, filter=on.filter.replace(vacancy_motion_gate=0.0))
+    off = dataclasses.replace(on, filter=on.filter.replace(vacancy_arrival_gate=0.0))
     stored_off, stored_on = json.loads(off.to_json()), json.loads(on.to_json())
-    assert "vacancy_motion_gate" not in stored_off["filter"] and stored_on["filter"]["vacancy_motion_gate"] == 1.0
+    assert "vacancy_arrival_gate" not in stored_off["filter"] and stored_on["filter"]["vacancy_arrival_gate"] == 1.0
     assert config_from_json(stored_off) == off and config_from_json(stored_on) == on
     for module in (demo, medium):
         stored = json.loads(module.get_config().data.to_json())["filter"]
-        assert "vacancy_motion_gate" not in stored and stored["motion_memory_s"] == 0.5 and "edge_velocity" not in stored
+        assert "vacancy_arrival_gate" not in stored and stored["motion_memory_s"] == 0.5 and "edge_velocity" not in stored

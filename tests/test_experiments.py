@@ -150,12 +150,12 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
     # The demo's: the quick experiment on five times the training scenes, every learned method mirrored.
     demo_setup = common.load_setup(str(demo.DEMO_CONFIG))
     assert demo_setup.config_path == str(demo.DEMO_CONFIG)
-    # (the filter of the README's demo figures: without the edge velocity, the vacancy's motion gate
+    # (the filter of the README's demo figures: without the edge velocity, the vacancy's arrival gate
     # off and the motion memory at 0.5 s)
     from experiments.configs import quick
     assert demo_setup.base.data == dataclasses.replace(setup.base.data, name="demo", num_train_scenes=120,
                                                        filter=setup.base.data.filter.replace(**quick.FILTER_OF_COMMITTED_RESULTS))
-    assert demo_setup.base.data.filter.motion_memory_s == 0.5 and demo_setup.base.data.filter.vacancy_motion_gate == 0.0
+    assert demo_setup.base.data.filter.motion_memory_s == 0.5 and demo_setup.base.data.filter.vacancy_arrival_gate == 0.0
     assert demo_setup.base.train == dataclasses.replace(setup.base.train, augment_mirror=True, max_seconds=None)
     assert demo_setup.base.model == setup.base.model and demo_setup.ogm_model("predrnn") == setup.ogm_model("predrnn")
     assert common.experiment_parser("x", "", default_config=demo.DEMO_CONFIG).parse_args([]).config == str(demo.DEMO_CONFIG)

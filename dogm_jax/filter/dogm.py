@@ -14,9 +14,10 @@ ones worse) and carry the dynamic mass into the cells they reach (``D_p = segmen
 capped at 1); incoming dynamic mass displaces F and S proportionally. The net dynamic mass that
 clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes *vacated* unknown mass, which
 the measurement resolves: free where the scan sees free space, static where it still sees occupancy
-(the mass had not moved), except for the share ``vacancy_motion_gate * M`` of it where there is
-motion evidence M (below), which is born like occupancy out of unknown space: along a car's
-sliding side face, the next part of the car takes the place of the mass that moved on. Particles that leave a cell the scan still measures occupied are
+(the mass had not moved), except for the share ``vacancy_arrival_gate * exp(-a / motion_memory_s)``
+of it in a cell that occupancy arrived in out of predicted free space ``a`` seconds ago
+(`edge_events`), which is born like occupancy out of unknown space: along a car's sliding side
+face, the next part of the car takes the place of the mass that moved on. Particles that leave a cell the scan still measures occupied are
 penalised (``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
 drives up, moves like an object to the particles but leaves occupancy behind. Particles that leave
 the grid, or become non-finite, die (weight 0) and are counted.
@@ -30,7 +31,7 @@ had none is *born* instead of discarded:
     D+ = [D_p (1 - m_F) + (beta U'_p + gamma F_p) m_O] / (1 - K)
     U+ = [U_p m_U] / (1 - K)
 
-with ``V_p`` the vacated mass that returns static (``(1 - vacancy_motion_gate M)`` of it) and
+with ``V_p`` the vacated mass that returns static (all of it but that share) and
 ``U'_p = U_p - V_p`` the other unknown mass, ``gamma =
 appearance_dynamic_fraction`` (occupancy appearing in predicted free space is what a moving object
 does) and ``beta = beta_0 + (gamma - beta_0) M``: occupancy out of unknown space is born mostly
@@ -418,8 +419,12 @@ def _clear_vacancy(previous_dynamic, arrived, params: FilterParams):
     return jnp.where(previous_dynamic > _TINY, jnp.clip((left_share - t) / (1.0 - t), 0.0, 1.0), 0.0)
 
 
-def update(pred: Prediction, evidence: Evidence, motion, params: FilterParams) -> Posterior:
-    """Combine the prediction with the measurement masses (see the module docstring)."""
+def update(pred: Prediction, evidence: Evidence, motion, arrival_age, params: FilterParams) -> Posterior:
+    """Combine the prediction with the measurement masses (see the module docstring).
+
+    ``motion`` ``(Hc, Wc)``: `motion_evidence`; ``arrival_age`` ``(H, W)``: seconds since occupancy
+    last arrived in each cell out of predicted free space (`edge_events`, before this scan's).
+    """
     m_occ, m_free = evidence.occupied, evidence.free
     m_unknown = jnp.clip(1.0 - m_occ - m_free, 0.0, 1.0)
     # New occupancy out of predicted free space is born dynamic in share gamma (the signature of
@@ -430,12 +435,14 @@ def update(pred: Prediction, evidence: Evidence, motion, params: FilterParams) -
     norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)
     confirmed = (1.0 - m_free) * norm  # what happens to S and D masses
     new_occupancy = m_occ * norm
-    # Vacated mass re-observed occupied had not moved: it returns as static; except where there
-    # is motion evidence, which says that the next part of a moving object may have taken its
-    # place (a car's sliding side face: every cell along it stays occupied while its dynamic
-    # mass moves on, and returning that as static turned the face static from its rear). That
-    # share is new occupancy out of unknown space, born dynamic in share beta.
-    vacated = pred.vacated * (1.0 - params.vacancy_motion_gate * blocks_to_cells(motion, params))
+    # Vacated mass re-observed occupied had not moved: it returns as static; except in a cell
+    # that occupancy arrived in out of predicted free space lately, where the next part of the
+    # object that arrived may have taken its place: along a car's sliding side face every cell
+    # stays occupied while its dynamic mass moves on, and returning that as static turned the
+    # face static from its rear. That share is new occupancy out of unknown space, born dynamic
+    # in share beta. A static object's cells never fill out of free space (`edge_events`).
+    gate = params.vacancy_arrival_gate * jnp.exp(-arrival_age / params.motion_memory_s)
+    vacated = pred.vacated * (1.0 - gate)
     fresh_unknown = pred.unknown - vacated
     new_dynamic = (beta * fresh_unknown + gamma * pred.free) * new_occupancy
     new_static = ((1.0 - beta) * fresh_unknown + vacated + (1.0 - gamma) * pred.free) * new_occupancy
@@ -767,7 +774,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     dt, dt_invalid = sanitize_dt(dt)
     pred = predict(state, dt, noise, params, evidence.occupied)
     motion = motion_evidence(state.motion, pred, evidence, dt, params)
-    post = update(pred, evidence, motion, params)
+    post = update(pred, evidence, motion, state.edge_age[0] + dt, params)
 
     # The per-cell results that particles gather are materialised: fused into the gathers they
     # would be recomputed per particle (`fusion`).

@@ -71,20 +71,21 @@ class FilterParams:
         measurement) reaches, and the neighbourhood of the informed birth.
       motion_conflict_low / motion_conflict_high: conflict below ``low`` is no motion (object
         edges flicker weakly); at ``high`` the evidence is full.
-      motion_memory_s: time constant with which motion evidence is forgotten (> 0). 1 s: a
-        car's sliding side face keeps the evidence its front made along its whole length (with
-        ``vacancy_motion_gate``; 0.5 s, the value before it, forgot it behind a crossing car's
-        front half).
+      motion_memory_s: time constant with which motion evidence is forgotten (> 0), and of the
+        vacancy's arrival gate (below). 1 s (0.5 s before the gate): with the gate, the crossing
+        and approach scenes' speed errors fell (the README).
       vacancy_check: in [0, 1]; particles that leave a cell the scan still measures occupied lose
         this share of the weight the contradiction accounts for (1: all of it).
       vacancy_threshold: in [0, 1); a cell counts as vacated only where more than this share of
         its dynamic mass left (net of what moved in), so the particle exchange inside a moving
         vehicle does not count.
-      vacancy_motion_gate: in [0, 1]; where there is motion evidence M, this share of M of the
-        vacated mass re-observed occupied is treated as new occupancy out of unknown space (born
-        dynamic in share beta) instead of returning as static: along a car's sliding side face
-        the mass that moved on is replaced by the next part of the same car, not by a static
-        object. 0: all of it returns static (the filter before the gate).
+      vacancy_arrival_gate: in [0, 1]; in a cell that occupancy arrived in out of predicted free
+        space ``a`` seconds ago (`dogm.edge_events`), this share times ``exp(-a /
+        motion_memory_s)`` of the vacated mass re-observed occupied is born like new occupancy out
+        of unknown space (dynamic in share beta) instead of returning as static: along a car's
+        sliding side face, the mass that moved on is replaced by the next part of the same car.
+        A static object's cells never fill out of free space. 0: all of it returns static (the
+        filter before the gate).
       birth_probability: p_B of the particle DOGM (Nuss et al.): the share of new dynamic mass
         that persistent particles in a cell leave to newborn ones, in (0, 1).
 
@@ -139,7 +140,7 @@ class FilterParams:
     appearance_dynamic_fraction: float = 0.9
     vacancy_check: float = 1.0
     vacancy_threshold: float = 0.5
-    vacancy_motion_gate: float = 1.0
+    vacancy_arrival_gate: float = 1.0
     birth_probability: float = 0.02
     edge_velocity: bool = True
     edge_event_mass: float = 0.3
@@ -164,7 +165,7 @@ class FilterParams:
             "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
-            "vacancy_motion_gate": fraction,
+            "vacancy_arrival_gate": fraction,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
             "edge_min_fit": number(0, 1, hi_open=True), "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
@@ -195,9 +196,9 @@ EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_ev
 TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
-# the turn rate with straight-moving particles, and those from before the vacancy's motion gate
+# the turn rate with straight-moving particles, and those from before the vacancy's arrival gate
 # without it (see `read_stored_fields` for the edge likelihood).
-ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_motion_gate": 0.0}
+ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -215,7 +216,7 @@ def stored_fields(fields: dict) -> dict:
     """The fields of a `FilterParams` (as ``dataclasses.asdict``) that a stored config keeps:
     without the edge velocity its parameters change nothing and are left out, and so is a zero
     turn-rate noise (the particles then move straight, bit for bit as before the turn rate
-    existed), a zero ``vacancy_motion_gate`` and, with a zero ``edge_likelihood_std``, the edge
+    existed), a zero ``vacancy_arrival_gate`` and, with a zero ``edge_likelihood_std``, the edge
     likelihood's fields, so a dataset
     or a run of the filter without them has the config (and the digests) of one from before they
     existed. `read_stored_fields` reads such a config back."""
@@ -224,8 +225,8 @@ def stored_fields(fields: dict) -> dict:
         left_out += TURN_FIELDS
     if fields.get("edge_likelihood_std", 0.0) == 0.0:
         left_out += LIKELIHOOD_FIELDS
-    if fields.get("vacancy_motion_gate", 0.0) == 0.0:
-        left_out += ("vacancy_motion_gate",)
+    if fields.get("vacancy_arrival_gate", 0.0) == 0.0:
+        left_out += ("vacancy_arrival_gate",)
     return {name: value for name, value in fields.items() if name not in left_out}
 
 
