@@ -214,19 +214,16 @@ def read_stored_fields(fields: dict) -> dict:
 
 def stored_fields(fields: dict) -> dict:
     """The fields of a `FilterParams` (as ``dataclasses.asdict``) that a stored config keeps:
-    without the edge velocity its parameters change nothing and are left out, and so is a zero
-    turn-rate noise (the particles then move straight, bit for bit as before the turn rate
-    existed), a zero ``vacancy_arrival_gate`` and, with a zero ``edge_likelihood_std``, the edge
-    likelihood's fields, so a dataset
-    or a run of the filter without them has the config (and the digests) of one from before they
-    existed. `read_stored_fields` reads such a config back."""
+    without the edge velocity its parameters change nothing and are left out; so is every field
+    of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
+    turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
+    before it) and, with a zero ``edge_likelihood_std``, the edge likelihood's fields, so a
+    dataset or a run of the filter without them has the config (and the digests) of one from
+    before they existed. `read_stored_fields` reads such a config back."""
     left_out = () if fields.get("edge_velocity", True) else EDGE_FIELDS
-    if fields.get("turn_rate_noise_rad_per_sqrt_s", 0.0) == 0.0:
-        left_out += TURN_FIELDS
+    left_out += tuple(name for name, absent in ABSENT_FIELD_VALUES.items() if fields.get(name, absent) == absent)
     if fields.get("edge_likelihood_std", 0.0) == 0.0:
         left_out += LIKELIHOOD_FIELDS
-    if fields.get("vacancy_arrival_gate", 0.0) == 0.0:
-        left_out += ("vacancy_arrival_gate",)
     return {name: value for name, value in fields.items() if name not in left_out}
 
 
