@@ -208,22 +208,25 @@ def draw_step_noise(key, params: FilterParams) -> StepNoise:
     seeds = jax.random.bits(key, (3,), jnp.uint32)
     turning = turns(params)
     words = _hash32(jnp.arange(2 * (n + nb) + turning * n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + seeds[0])
-    uniform = (jnp.stack([words & 0xFFFF, words >> 16], -1).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)  # (2(n + nb) [+ n], 2)
+    # Each word's low and high halves, as two arrays (not one (M, 2) array: XLA wrote that
+    # interleaved layout in a kernel of its own, 2 ms per step, instead of fusing it into the
+    # consumers): row i of the draws is (low[i], high[i]).
+    low, high = (((half).astype(jnp.float32) + 0.5) * (1.0 / 65536.0) for half in (words & 0xFFFF, words >> 16))
+    pair = lambda start, stop: jnp.stack([low[start:stop], high[start:stop]], -1)  # noqa: E731
     # Process noise is uniform on [-sqrt(3), sqrt(3)] (unit variance), not Gaussian: inside the
     # step the Gaussian's erf_inv over 4N numbers cost ~20 ms per step on a 2-core CPU, and the
     # shape of a per-step random walk hardly matters (its sum over steps is near-Gaussian anyway).
     half_width = 3.0**0.5
-    process = (2.0 * uniform[: 2 * n] - 1.0) * half_width
-    birth_u = uniform[2 * n : 2 * (n + nb)]
-    turn = (2.0 * uniform[2 * (n + nb) :, 0] - 1.0) * half_width if turning else jnp.zeros((n,), jnp.float32)
+    process = lambda u: (2.0 * u - 1.0) * half_width  # noqa: E731
+    turn = process(low[2 * (n + nb) :]) if turning else jnp.zeros((n,), jnp.float32)
     # Newborn velocities are Gaussian (Box-Muller): the prior's shape matters there.
-    radius = jnp.sqrt(-2.0 * jnp.log(birth_u[nb:, 0]))
-    angle = 2.0 * jnp.pi * birth_u[nb:, 1]
+    radius = jnp.sqrt(-2.0 * jnp.log(low[2 * n + nb : 2 * (n + nb)]))
+    angle = 2.0 * jnp.pi * high[2 * n + nb : 2 * (n + nb)]
     u0 = (seeds[1:] >> 8).astype(jnp.float32) * (1.0 / 16777216.0)  # 24-bit uniforms in [0, 1)
     return StepNoise(
-        position=process[:n],
-        velocity=process[n:],
-        birth_offset=birth_u[:nb],
+        position=process(pair(0, n)),
+        velocity=process(pair(n, 2 * n)),
+        birth_offset=pair(2 * n, 2 * n + nb),
         birth_velocity=jnp.stack([radius * jnp.cos(angle), radius * jnp.sin(angle)], -1),
         birth_u0=u0[0],
         resample_u0=u0[1],
