@@ -176,3 +176,20 @@ def test_a_config_without_the_vacancy_arrival_gate_keeps_the_digests_of_before_i
     for module in (demo, medium):
         stored = json.loads(module.get_config().data.to_json())["filter"]
         assert "vacancy_arrival_gate" not in stored and stored["motion_memory_s"] == 0.5 and "edge_velocity" not in stored
+        assert "vacancy_arrival_time_s" not in stored
+
+
+def test_a_config_from_the_gates_first_version_reads_back_with_its_time_constant():
+    """The gate's time constant came after the gate: a stored config with the gate but without
+    ``vacancy_arrival_time_s`` ran it with 1 s (the motion memory's default then) and reads back
+    so; the default (3 s) is stored; without the gate the time constant changes nothing and is
+    left out (the configs of before the gate keep their digests)."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    on = BuildConfig()
+    stored = json.loads(on.to_json())
+    assert stored["filter"]["vacancy_arrival_time_s"] == 3.0 and config_from_json(stored) == on
+    del stored["filter"]["vacancy_arrival_time_s"]
+    assert config_from_json(stored).filter.vacancy_arrival_time_s == 1.0
+    no_gate = dataclasses.replace(on, filter=on.filter.replace(vacancy_arrival_gate=0.0))
+    stored_no_gate = json.loads(no_gate.to_json())
+    assert "vacancy_arrival_time_s" not in stored_no_gate["filter"] and config_from_json(stored_no_gate) == no_gate

@@ -164,17 +164,20 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
     assert result.free_inside_measured.max() == 0
 
 
-# The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s) are asserted where
-# they are met with a margin (receding, oncoming); the crossing cars (which meet them on average,
-# by less than the seeds' spread on one jax version or the other), the approach scene's crossing
-# car and the turning car (a constant-velocity particle model lags the turn) are held near what
-# was measured. Measured (seeds 0-5; error / per-cell error after 2 s in m/s, dynamic-dominant
-# share after 1 s; jax 0.10.2, then jax 0.12.1 where it differs): away 0.07 / 0.39, 1.00; toward
-# 0.39 / 0.56, 1.00; turning 1.75 / 1.86, 1.00; crossing beside a moving ego 0.36 / 0.53, 0.82
-# (0.47 / 0.60, 0.83); crossing seen by a static ego 0.30 / 0.44, 0.85 (0.28 / 0.48, 0.86); the
-# approach scene's crossing car 0.71 / 0.88, 0.92 (0.77 / 0.93, 0.91). Before the vacancy's
-# arrival gate and the 1 s motion memory (jax 0.10.2): crossing beside a moving ego 0.42 / 0.54,
-# 0.73; seen by a static ego 0.33 / 0.51, 0.71; the approach scene 0.86 / 0.98, 0.47 (README).
+# The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s; >= 90 % of the
+# cells dynamic-dominant after 1 s) are asserted where they are met with a margin (receding,
+# oncoming, the crossing car seen by a static ego); the crossing car beside a moving ego (which
+# meets the speed target on average, by less than the seeds' spread), the approach scene's
+# crossing car and the turning car (a constant-velocity particle model lags the turn) are held
+# near what was measured. Measured (seeds 0-5; error / per-cell error after 2 s in m/s,
+# dynamic-dominant share after 1 s; jax 0.10.2, then jax 0.12.1): away 0.08 / 0.39, 1.00 (0.06 /
+# 0.40, 1.00); toward 0.39 / 0.56, 1.00 (0.40 / 0.56, 1.00); turning 1.77 / 1.89, 1.00 (1.82 /
+# 1.92, 1.00); crossing beside a moving ego 0.40 / 0.52, 0.84 (0.43 / 0.59, 0.85); crossing seen
+# by a static ego 0.27 / 0.43, 1.00 (0.29 / 0.44, 0.99); the approach scene's crossing car 0.69 /
+# 0.86, 0.91 (0.76 / 0.93, 0.92). With the gate's first version (1 s, beta from the motion
+# evidence alone; jax 0.10.2): crossing beside a moving ego 0.36 / 0.53, 0.82; seen by a static
+# ego 0.30 / 0.44, 0.85; the approach scene 0.71 / 0.88, 0.92. Before the gate: 0.42 / 0.54,
+# 0.73; 0.33 / 0.51, 0.71; 0.86 / 0.98, 0.47 (README).
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [
@@ -182,7 +185,7 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
         ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 2.1, 2.2),
         ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.75, 0.55, 1.0),
-        ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.8, 0.6, 1.0),
+        ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.9, 0.5, 1.0),
         ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.85, 1.0, 1.2),
     ],
 )
@@ -206,19 +209,21 @@ def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_param
 
 def test_the_vacancy_arrival_gate_keeps_a_sliding_side_face_dynamic(check_params):
     """A crossing car's side face slides along itself: every cell along it stays measured occupied
-    while its dynamic mass moves on. Without the gate that vacated mass returned as static, and the
-    face turned static from its rear; the cells' own arrival out of free space now lets the next
-    part of the car take its place. The car's cells dynamic-dominant after 1 s, seeds 0-5: 0.85 /
-    0.86 with it, 0.75 / 0.77 without (jax 0.10.2 / 0.12.1; 0.71 without it and with the 0.5 s
-    motion memory of before). Static objects never fill out of free space: the static tests
-    above run with it."""
+    while its dynamic mass moves on. Without the gate that mass returned as static (vacated) or
+    was re-born mostly static (unknown, once the block's motion evidence had decayed behind the
+    car's front), and the face turned static from its rear; the cells' own arrival out of free
+    space, while they stay occupied, now lets the next part of the car take its place. The car's
+    cells dynamic-dominant after 1 s, seeds 0-5: 1.00 / 0.99 with it, 0.75 / 0.77 without (jax
+    0.10.2 / 0.12.1; 0.85 / 0.86 with the gate's first version, 1 s and beta from the motion
+    evidence alone). Static objects never fill out of free space: the static tests above run
+    with it."""
     scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
     off_params = check_params.replace(vacancy_arrival_gate=0.0)
     on, off = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (check_params, off_params))
     share_on, share_off = (np.mean([r.moving_dynamic_share[10] for r in rs]) for rs in (on, off))
     print(f"crossing 7 m/s, static ego (seeds {SEEDS}): dynamic-dominant after 1 s {share_on:.2f} with the gate, "
           f"{share_off:.2f} without")
-    assert share_on >= share_off + 0.05
+    assert share_on >= share_off + 0.15
 
 
 def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(check_params):

@@ -14,10 +14,11 @@ ones worse) and carry the dynamic mass into the cells they reach (``D_p = segmen
 capped at 1); incoming dynamic mass displaces F and S proportionally. The net dynamic mass that
 clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes *vacated* unknown mass, which
 the measurement resolves: free where the scan sees free space, static where it still sees occupancy
-(the mass had not moved), except for the share ``vacancy_arrival_gate * exp(-a / motion_memory_s)``
-of it in a cell that occupancy arrived in out of predicted free space ``a`` seconds ago
-(`edge_events`), which is born like occupancy out of unknown space: along a car's sliding side
-face, the next part of the car takes the place of the mass that moved on. Particles that leave a cell the scan still measures occupied are
+(the mass had not moved), except for the share ``A = vacancy_arrival_gate * exp(-a /
+vacancy_arrival_time_s)`` of it in a cell that occupancy arrived in out of predicted free space
+``a`` seconds ago and has not left since (`edge_events`), which is born like occupancy out of
+unknown space: along a car's sliding side face, the next part of the car takes the place of the
+mass that moved on. Particles that leave a cell the scan still measures occupied are
 penalised (``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
 drives up, moves like an object to the particles but leaves occupancy behind. Particles that leave
 the grid, or become non-finite, die (weight 0) and are counted.
@@ -34,7 +35,7 @@ had none is *born* instead of discarded:
 with ``V_p`` the vacated mass that returns static (all of it but that share) and
 ``U'_p = U_p - V_p`` the other unknown mass, ``gamma =
 appearance_dynamic_fraction`` (occupancy appearing in predicted free space is what a moving object
-does) and ``beta = beta_0 + (gamma - beta_0) M``: occupancy out of unknown space is born mostly
+does) and ``beta = beta_0 + (gamma - beta_0) max(M, A)``: occupancy out of unknown space is born mostly
 static (``beta_0 = unknown_birth_dynamic_fraction``) unless there is *motion evidence* M near the
 cell: conflict between prediction and measurement (``S_p m_F + F_p m_O``, an object left or
 arrived; arrivals only in cells with a return) within ``motion_radius_m``, lately (`motion_evidence`). The inside of a receding car,
@@ -426,7 +427,7 @@ def update(pred: Prediction, evidence: Evidence, motion, arrival_age, params: Fi
     """Combine the prediction with the measurement masses (see the module docstring).
 
     ``motion`` ``(Hc, Wc)``: `motion_evidence`; ``arrival_age`` ``(H, W)``: seconds since occupancy
-    last arrived in each cell out of predicted free space (`edge_events`, before this scan's).
+    arrived in each cell out of predicted free space and stayed (`arrival_since_departure`).
     """
     m_occ, m_free = evidence.occupied, evidence.free
     m_unknown = jnp.clip(1.0 - m_occ - m_free, 0.0, 1.0)
@@ -434,7 +435,13 @@ def update(pred: Prediction, evidence: Evidence, motion, arrival_age, params: Fi
     # a moving object); out of unknown space in share beta, from beta_0 (mostly static) up to
     # gamma where there is recent motion evidence nearby (`motion_evidence`).
     beta0, gamma = params.unknown_birth_dynamic_fraction, params.appearance_dynamic_fraction
-    beta = beta0 + (gamma - beta0) * blocks_to_cells(motion, params)
+    # The arrival gate A: occupancy arrived in this cell out of predicted free space ``a`` seconds
+    # ago and has not left since (`arrival_since_departure`), i.e. a moving object still covers
+    # it. Its unknown mass re-observed occupied is that object's, however far the object's front
+    # (where the block's motion evidence M is) has gone on: a 4.5 m car's side face covers a cell
+    # for 0.6 s at 7 m/s, 1.8 s at 2.5 m/s, and with beta from M alone its rear turned static.
+    gate = params.vacancy_arrival_gate * jnp.exp(-arrival_age / params.vacancy_arrival_time_s)
+    beta = beta0 + (gamma - beta0) * jnp.maximum(blocks_to_cells(motion, params), gate)
     norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)
     confirmed = (1.0 - m_free) * norm  # what happens to S and D masses
     new_occupancy = m_occ * norm
@@ -444,7 +451,6 @@ def update(pred: Prediction, evidence: Evidence, motion, arrival_age, params: Fi
     # stays occupied while its dynamic mass moves on, and returning that as static turned the
     # face static from its rear. That share is new occupancy out of unknown space, born dynamic
     # in share beta. A static object's cells never fill out of free space (`edge_events`).
-    gate = params.vacancy_arrival_gate * jnp.exp(-arrival_age / params.motion_memory_s)
     vacated = pred.vacated * (1.0 - gate)
     fresh_unknown = pred.unknown - vacated
     new_dynamic = (beta * fresh_unknown + gamma * pred.free) * new_occupancy
@@ -524,6 +530,15 @@ def edge_events(previous_age, pred: Prediction, evidence: Evidence, dt, params: 
     arrived = hit & (pred.free > mass)
     left = ~hit_nearby & (evidence.free > mass) & (pred.static + pred.dynamic > mass)
     return jnp.where(jnp.stack([arrived, left]), 0.0, jnp.minimum(previous_age + dt, _NEVER_S))
+
+
+def arrival_since_departure(edge_age, dt):
+    """``(H, W)`` seconds since occupancy arrived in each cell out of predicted free space, where
+    it has not left since (the arrival is younger than the last departure); `_NEVER_S` elsewhere.
+
+    ``edge_age``: `edge_events` of the previous step, ``(2, H, W)``; ``dt``: this step's seconds.
+    """
+    return jnp.where(edge_age[0] < edge_age[1], edge_age[0] + dt, _NEVER_S)
 
 
 def _edge_gradients(age, params: FilterParams):
@@ -777,7 +792,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     dt, dt_invalid = sanitize_dt(dt)
     pred = predict(state, dt, noise, params, evidence.occupied)
     motion = motion_evidence(state.motion, pred, evidence, dt, params)
-    post = update(pred, evidence, motion, state.edge_age[0] + dt, params)
+    post = update(pred, evidence, motion, arrival_since_departure(state.edge_age, dt), params)
 
     # The per-cell results that particles gather are materialised: fused into the gathers they
     # would be recomputed per particle (`fusion`).

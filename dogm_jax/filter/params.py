@@ -80,12 +80,18 @@ class FilterParams:
         its dynamic mass left (net of what moved in), so the particle exchange inside a moving
         vehicle does not count.
       vacancy_arrival_gate: in [0, 1]; in a cell that occupancy arrived in out of predicted free
-        space ``a`` seconds ago (`dogm.edge_events`), this share times ``exp(-a /
-        motion_memory_s)`` of the vacated mass re-observed occupied is born like new occupancy out
-        of unknown space (dynamic in share beta) instead of returning as static: along a car's
-        sliding side face, the mass that moved on is replaced by the next part of the same car.
-        A static object's cells never fill out of free space. 0: all of it returns static (the
-        filter before the gate).
+        space ``a`` seconds ago and has not left since (`dogm.edge_events`), the share ``A``, this
+        times ``exp(-a / vacancy_arrival_time_s)``, of the vacated mass re-observed occupied is
+        born like new occupancy out of unknown space instead of returning as static, and such
+        occupancy is born dynamic in share ``beta`` from at least ``A`` as motion evidence: along
+        a car's sliding side face, the mass that moved on is replaced by the next part of the same
+        car. A static object's cells never fill out of free space. 0: all of it returns static
+        and beta comes from the motion evidence alone (the filter before the gate).
+      vacancy_arrival_time_s: the gate's time constant (> 0): 3 s, so that the side face of a car
+        that covers a cell for up to ~2 s (a 4.5 m car at 2.5 m/s) stays dynamic. A stored config
+        with the gate but without it (the gate's first version, 2026-12-23, whose time constant
+        was ``motion_memory_s`` = 1 s and whose beta came from the motion evidence alone) reads
+        back with 1 s; without the gate it is not stored.
       birth_probability: p_B of the particle DOGM (Nuss et al.): the share of new dynamic mass
         that persistent particles in a cell leave to newborn ones, in (0, 1).
 
@@ -141,6 +147,7 @@ class FilterParams:
     vacancy_check: float = 1.0
     vacancy_threshold: float = 0.5
     vacancy_arrival_gate: float = 1.0
+    vacancy_arrival_time_s: float = 3.0
     birth_probability: float = 0.02
     edge_velocity: bool = True
     edge_event_mass: float = 0.3
@@ -165,7 +172,7 @@ class FilterParams:
             "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
-            "vacancy_arrival_gate": fraction,
+            "vacancy_arrival_gate": fraction, "vacancy_arrival_time_s": positive,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
             "edge_min_fit": number(0, 1, hi_open=True), "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
@@ -197,18 +204,22 @@ TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate
-# without it (see `read_stored_fields` for the edge likelihood).
+# without it (see `read_stored_fields` for the edge likelihood and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0}
 
 
 def read_stored_fields(fields: dict) -> dict:
     """The inverse of `stored_fields`: a stored config's fields with the absent ones that matter
     filled in (`ABSENT_FIELD_VALUES`; and a config with the edge velocity but without the edge
-    likelihood's fields ran the filter from before it, ``edge_likelihood_std = 0``). The others
-    keep their defaults."""
+    likelihood's fields ran the filter from before it, ``edge_likelihood_std = 0``; one with the
+    gate but without its time constant ran it with 1 s). The others keep their defaults."""
     fields = {**ABSENT_FIELD_VALUES, **fields}
     if fields["edge_velocity"] and "edge_likelihood_std" not in fields:
         fields["edge_likelihood_std"] = 0.0
+    if fields["vacancy_arrival_gate"] != 0.0 and "vacancy_arrival_time_s" not in fields:
+        # The gate's first version: its time constant was the motion memory's (1 s); its beta
+        # came from the motion evidence alone, which no setting of this filter reproduces.
+        fields["vacancy_arrival_time_s"] = 1.0
     return fields
 
 
@@ -217,10 +228,13 @@ def stored_fields(fields: dict) -> dict:
     without the edge velocity its parameters change nothing and are left out; so is every field
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
-    before it) and, with a zero ``edge_likelihood_std``, the edge likelihood's fields, so a
-    dataset or a run of the filter without them has the config (and the digests) of one from
-    before they existed. `read_stored_fields` reads such a config back."""
+    before it, whose time constant is then left out too) and, with a zero
+    ``edge_likelihood_std``, the edge likelihood's fields, so a dataset or a run of the filter
+    without them has the config (and the digests) of one from before they existed.
+    `read_stored_fields` reads such a config back."""
     left_out = () if fields.get("edge_velocity", True) else EDGE_FIELDS
+    if fields.get("vacancy_arrival_gate", 0.0) == 0.0:
+        left_out += ("vacancy_arrival_time_s",)  # no gate: its time constant changes nothing
     left_out += tuple(name for name, absent in ABSENT_FIELD_VALUES.items() if fields.get(name, absent) == absent)
     if fields.get("edge_likelihood_std", 0.0) == 0.0:
         left_out += LIKELIHOOD_FIELDS

@@ -214,13 +214,15 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
 
     # --- update ---
     beta0, gamma = f32(params.unknown_birth_dynamic_fraction), f32(params.appearance_dynamic_fraction)
-    beta = beta0 + (gamma - beta0) * np.repeat(np.repeat(motion, b, 0), b, 1)[: grid.rows, : grid.cols]
+    # The arrival gate: occupancy arrived out of predicted free space and has not left since.
+    arrival_age = np.where(state.edge_age[0] < state.edge_age[1], state.edge_age[0] + dt, f32(_NEVER_S))  # before this scan's events
+    gate = f32(params.vacancy_arrival_gate) * np.exp(-arrival_age / f32(params.vacancy_arrival_time_s))
+    beta = beta0 + (gamma - beta0) * np.maximum(np.repeat(np.repeat(motion, b, 0), b, 1)[: grid.rows, : grid.cols], gate)
     norm = 1 / (1 - (static + dynamic) * m_free)
     confirmed = (1 - m_free) * norm
     new_occupancy = m_occ * norm
     post_free = (free * (1 - m_occ) + unknown * m_free) * norm
-    arrival_age = state.edge_age[0] + dt  # before this scan's events
-    vacated = vacated * (1 - f32(params.vacancy_arrival_gate) * np.exp(-arrival_age / f32(params.motion_memory_s)))  # returns static
+    vacated = vacated * (1 - gate)  # returns static
     fresh_unknown = unknown - vacated
     post_static = static * confirmed + ((1 - beta) * fresh_unknown + vacated + (1 - gamma) * free) * new_occupancy
     new_dynamic = (beta * fresh_unknown + gamma * free) * new_occupancy
