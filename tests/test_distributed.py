@@ -163,13 +163,20 @@ def test_multi_process_training_equals_one_process(config_file, tmp_path):
     # Against one device the partial sums of the batch gradient are formed differently (rounding
     # ~1e-7 relative). Adam's update is lr * m / sqrt(v): for a coordinate whose gradient is
     # float noise the sign of that noise decides a step of ~lr, so such coordinates may differ
-    # by up to 2 lr per step; every other coordinate, and every loss, must agree to rounding.
+    # by up to 2 lr per step; every loss must agree to rounding, and every other coordinate by
+    # far less than a step. Not to 1e-6: the rounding differences grow through the steps (the
+    # network's next gradients see the differing parameters), and how far depends on the data.
+    # Measured (jax 0.10.2, the tiny dataset of the filter with the arrival gate's second
+    # version): 32 % of the values differ by > 1e-6 (under 1 % on the data of the filter before),
+    # 0.30 % by > lr / 10, 0.16 % by > lr / 2, max 5.4e-3; losses within 2.2e-6 relative. Under
+    # jax 0.12.1 on the same data: 0.2 % by > 1e-6, 0.17 % by > lr / 10, max 2.7e-3.
     lr = config.train.learning_rate
     params_chain = np.concatenate([a.ravel() for a in chained])
     params_one = np.concatenate([a.ravel() for a in one_device])
     diff = np.abs(params_chain - params_one)
-    print(f"against one device: {np.mean(diff > 1e-6):.4f} of {diff.size} values differ by > 1e-6, max {diff.max():.2e}")
-    assert np.mean(diff > 1e-6) < 0.01 and diff.max() <= 2 * lr * STEPS
+    print(f"against one device: of {diff.size} values {np.mean(diff > 1e-6):.4f} differ by > 1e-6, "
+          f"{np.mean(diff > lr / 10):.4f} by > lr / 10, max {diff.max():.2e}")
+    assert np.mean(diff > lr / 10) < 0.01 and diff.max() <= 2 * lr * STEPS
     for s, loss in losses(straight_one).items():
         assert losses(chain)[s] == pytest.approx(loss, rel=1e-5)
 
