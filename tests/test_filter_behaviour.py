@@ -159,9 +159,29 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
     parked = float(np.nanmin(result.parked_static_share_1s))
     print(f"ego {ego_speed} m/s: static-object cells with D > 0.5, worst frame {worst:.3f}; parked car cells observed "
           f">= 1 s static-dominant {parked:.2f}; free-dominant cells measured occupied {result.free_inside_measured.max():.0f}")
-    assert worst < 0.02  # 0.003 / 0.015 measured (0.043 / 0.026 before the vacancy check and motion evidence)
+    # 0.003 / 0.003 measured (0.003 / 0.014 without the reveal guard; 0.043 / 0.026 before the
+    # vacancy check and motion evidence)
+    assert worst < 0.01
     assert parked >= 0.95
     assert result.free_inside_measured.max() == 0
+
+
+def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_params):
+    """Passing an occluder, a 10 m/s ego sees the cells beyond its back face free from the face's
+    own plane, then the face from behind: its returns fall on both sides of the cell boundary it
+    lies on, into the cells just seen free. Counted as arrivals, they made motion evidence and
+    the face, revealed out of unknown space, was born dynamic (9 of its 29 cells D 0.8, a frame
+    with 1.4 % of the static-object cells D > 0.5); the reveal guard (`dogm.arrival_cells`) does
+    not count arrivals beside a surface the scan reveals. Seed 0, worst frame: 0.003 with it,
+    0.015 without (jax 0.10.2; 0.014 under 0.12.1)."""
+    scene = synthetic.approach_scene(10.0, 3.0)
+    worst = {}
+    for guard in (True, False):
+        result = check_scene(check_params.replace(reveal_guard=guard), scene, lidar=CHECK_LIDAR, seed=0)
+        worst[guard] = float(np.nanmax(result.static_dynamic_share[result.static_cells >= 20]))
+    print(f"approach scene, ego 10 m/s: static-object cells with D > 0.5, worst frame {worst[True]:.3f} with the reveal "
+          f"guard, {worst[False]:.3f} without")
+    assert worst[True] < 0.01 <= worst[False]
 
 
 # The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s; >= 90 % of the
@@ -171,13 +191,14 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
 # crossing car and the turning car (a constant-velocity particle model lags the turn) are held
 # near what was measured. Measured (seeds 0-5; error / per-cell error after 2 s in m/s,
 # dynamic-dominant share after 1 s; jax 0.10.2, then jax 0.12.1): away 0.08 / 0.39, 1.00 (0.06 /
-# 0.40, 1.00); toward 0.39 / 0.56, 1.00 (0.40 / 0.56, 1.00); turning 1.77 / 1.89, 1.00 (1.82 /
-# 1.92, 1.00); crossing beside a moving ego 0.40 / 0.52, 0.84 (0.43 / 0.59, 0.85); crossing seen
-# by a static ego 0.27 / 0.43, 1.00 (0.29 / 0.44, 0.99); the approach scene's crossing car 0.69 /
-# 0.86, 0.91 (0.76 / 0.93, 0.92). With the gate's first version (1 s, beta from the motion
-# evidence alone; jax 0.10.2): crossing beside a moving ego 0.36 / 0.53, 0.82; seen by a static
-# ego 0.30 / 0.44, 0.85; the approach scene 0.71 / 0.88, 0.92. Before the gate: 0.42 / 0.54,
-# 0.73; 0.33 / 0.51, 0.71; 0.86 / 0.98, 0.47 (README).
+# 0.40, 1.00); toward 0.39 / 0.56, 1.00 (0.39 / 0.56, 1.00); turning 1.78 / 1.89, 1.00 (1.82 /
+# 1.93, 1.00); crossing beside a moving ego 0.47 / 0.61, 0.85 (0.51 / 0.62, 0.84); crossing seen
+# by a static ego 0.27 / 0.43, 1.00 (0.29 / 0.44, 0.99); the approach scene's crossing car 0.78 /
+# 0.96, 0.92 (0.74 / 0.90, 0.92). Before the reveal guard (jax 0.10.2): crossing beside a moving
+# ego 0.40 / 0.52, 0.84; the approach scene 0.69 / 0.86, 0.91; the others within 0.01. With the
+# gate's first version (1 s, beta from the motion evidence alone; jax 0.10.2): crossing beside a
+# moving ego 0.36 / 0.53, 0.82; seen by a static ego 0.30 / 0.44, 0.85; the approach scene 0.71 /
+# 0.88, 0.92. Before the gate: 0.42 / 0.54, 0.73; 0.33 / 0.51, 0.71; 0.86 / 0.98, 0.47 (README).
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [

@@ -38,9 +38,11 @@ appearance_dynamic_fraction`` (occupancy appearing in predicted free space is wh
 does) and ``beta = beta_0 + (gamma - beta_0) max(M, A)``: occupancy out of unknown space is born mostly
 static (``beta_0 = unknown_birth_dynamic_fraction``) unless there is *motion evidence* M near the
 cell: conflict between prediction and measurement (``S_p m_F + F_p m_O``, an object left or
-arrived; arrivals only in cells with a return) within ``motion_radius_m``, lately (`motion_evidence`). The inside of a receding car,
-seen as its rear face moves on, is born dynamic that way; a static object never produces such
-conflict, whatever the ego does, so its newly seen parts are born static. The four still sum to 1.
+arrived; arrivals only in cells with a return, and not beside a surface that the scan reveals
+out of unknown space, `arrival_cells`) within ``motion_radius_m``, lately (`motion_evidence`).
+The inside of a receding car, seen as its rear face moves on, is born dynamic that way; a static
+object never produces such conflict, whatever the ego does, so its newly seen parts are born
+static. The four still sum to 1.
 The new dynamic mass (the last term of D+) is explained by the persistent particles in proportion
 ``rho = D_p / (D_p + p_B (1 - D_p))`` (``p_B = birth_probability``): they are scaled up by it, as
 in the particle DOGM of Nuss et al., and only the share ``1 - rho`` is born. Persistent particles
@@ -389,6 +391,31 @@ def returns(evidence: Evidence, params: FilterParams):
     return hit, neighbourhood_min(jnp.where(hit, 0.0, 1.0)) < 0.5
 
 
+def arrival_cells(hit, pred: Prediction, params: FilterParams):
+    """``(H, W)`` bool: the cells with a return (``hit``) whose arrival out of predicted free space
+    can count as motion evidence.
+
+    With ``reveal_guard``, not those within one cell of a surface revealed by this scan (a return
+    where unknown space was predicted, ``U_p > 0.5``, and no dynamic mass within a cell,
+    ``D_p < 0.1``): a surface's first returns spread a cell beyond it (range noise, a face on a
+    cell boundary, the evidence's range spread along a grazing beam), into cells a beam beside the
+    surface had just seen free. Followed through the scans
+    (small grid, the approach scene with a 10 m/s ego, seed 0): passing an occluder, the ego saw
+    the cells beyond its back face free from the face's own plane, then the face from behind; its
+    returns fell on both sides of the cell boundary it lies on, the conflict saturated the motion
+    evidence, and 9 of the face's cells, revealed out of unknown space, were born dynamic (D 0.8).
+    A moving object's arrivals are at its front, which enters free space beside cells it covered
+    the scan before; where its particles predict dynamic mass next to a revealed cell, that cell
+    may be its next part, so the guard leaves those arrivals alone. A car coming out of a shadow,
+    before any particle knows it, loses the arrivals beside its revealed parts.
+    """
+    if not params.reveal_guard:
+        return hit
+    no_dynamic_near = neighbourhood_min(-pred.dynamic) > -0.1
+    revealed = hit & (pred.unknown > 0.5) & no_dynamic_near
+    return hit & (neighbourhood_min(jnp.where(revealed, 0.0, 1.0)) > 0.5)
+
+
 def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
     """``(Hc, Wc)`` in [0, 1] (blocks, see `motion_blocks`): has something moved nearby lately?
 
@@ -396,8 +423,10 @@ def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, p
     space was predicted (an object arrived) and free space measured where occupancy was
     predicted (it left). Static objects do not produce it, whatever the ego does: a shadow
     sweeping a wall, or a roof coming into view, turns unknown into occupied, never free into
-    occupied. The conflict counts in its block's neighbourhood (the cells a vehicle's new
-    surface occupies lie near the cells it left or entered), above ``motion_conflict_low``
+    occupied (and the first returns of a surface that a scan reveals, spread into the cells
+    beside it that were just seen free, do not count: `arrival_cells`). The conflict counts in its
+    block's neighbourhood (the cells a vehicle's new surface occupies lie near the cells it left or
+    entered), above ``motion_conflict_low``
     (weaker conflict is the noise of object edges), saturates at ``motion_conflict_high`` and is
     remembered with time constant ``motion_memory_s``.
     """
@@ -409,7 +438,7 @@ def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, p
     # object is still there beside them; a vehicle that left is a cell or more away by now.
     hit, hit_nearby = returns(evidence, params)
     conflict = (jnp.where(hit_nearby, 0.0, pred.static * evidence.free)
-                + jnp.where(hit, pred.free * evidence.occupied, 0.0))
+                + jnp.where(arrival_cells(hit, pred, params), pred.free * evidence.occupied, 0.0))
     near = _neighbourhood(_block_max(conflict, params), jax.lax.max, -jnp.inf)
     low, high = params.motion_conflict_low, params.motion_conflict_high
     now = jnp.clip((near - low) / (high - low), 0.0, 1.0)

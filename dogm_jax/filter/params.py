@@ -18,7 +18,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
-                  "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std")
+                  "reveal_guard", "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +74,11 @@ class FilterParams:
       motion_memory_s: time constant with which motion evidence is forgotten (> 0), and of the
         vacancy's arrival gate (below). 1 s (0.5 s before the gate): with the gate, the crossing
         and approach scenes' speed errors fell (the README).
+      reveal_guard (static): arrivals within one cell of a surface this scan revealed out of
+        unknown space, away from predicted dynamic mass, are no motion evidence (True, the
+        default; `dogm.arrival_cells`): such a surface's first returns spread a cell beyond it,
+        into cells just seen free. False: the filter before it (a stored config without the
+        field reads back so).
       vacancy_check: in [0, 1]; particles that leave a cell the scan still measures occupied lose
         this share of the weight the contradiction accounts for (1: all of it).
       vacancy_threshold: in [0, 1); a cell counts as vacated only where more than this share of
@@ -143,6 +148,7 @@ class FilterParams:
     motion_conflict_low: float = 0.2
     motion_conflict_high: float = 0.5
     motion_memory_s: float = 1.0
+    reveal_guard: bool = True
     appearance_dynamic_fraction: float = 0.9
     vacancy_check: float = 1.0
     vacancy_threshold: float = 0.5
@@ -171,6 +177,7 @@ class FilterParams:
             "position_noise_m_per_sqrt_s": non_negative, "turn_rate_noise_rad_per_sqrt_s": non_negative, "birth_velocity_std_mps": non_negative, "max_speed_mps": positive,
             "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
+            "reveal_guard": flag(),
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
             "vacancy_arrival_gate": fraction, "vacancy_arrival_time_s": positive,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
@@ -204,8 +211,10 @@ TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate
-# without it (see `read_stored_fields` for the edge likelihood and the gate's time constant).
-ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0}
+# or the reveal guard without them (see `read_stored_fields` for the edge likelihood and the
+# gate's time constant).
+ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
+                       "reveal_guard": False}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -228,7 +237,7 @@ def stored_fields(fields: dict) -> dict:
     without the edge velocity its parameters change nothing and are left out; so is every field
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
-    before it, whose time constant is then left out too) and, with a zero
+    before it, whose time constant is then left out too; no reveal guard) and, with a zero
     ``edge_likelihood_std``, the edge likelihood's fields, so a dataset or a run of the filter
     without them has the config (and the digests) of one from before they existed.
     `read_stored_fields` reads such a config back."""

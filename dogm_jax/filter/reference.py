@@ -199,7 +199,11 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     # --- motion evidence ---
     hit = m_occ >= f32(params.occupied_mass)
     hit_nearby = _window(hit.astype(f32), 1, np.max) > 0.5
-    conflict = np.where(hit_nearby, f32(0), static * m_free) + np.where(hit, free * m_occ, f32(0))
+    arrival = hit
+    if params.reveal_guard:  # not beside a surface this scan revealed out of unknown space, away from dynamic mass
+        revealed = hit & (unknown > f32(0.5)) & (_window(dynamic, 1, np.max) < f32(0.1))
+        arrival = hit & ~(_window(revealed.astype(f32), 1, np.max) > 0.5)
+    conflict = np.where(hit_nearby, f32(0), static * m_free) + np.where(arrival, free * m_occ, f32(0))
     low, high = f32(params.motion_conflict_low), f32(params.motion_conflict_high)
     b, hc, wc = motion_blocks(params)
     padded = np.pad(conflict, ((0, hc * b - grid.rows), (0, wc * b - grid.cols)))
