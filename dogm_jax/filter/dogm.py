@@ -388,7 +388,12 @@ def returns(evidence: Evidence, params: FilterParams):
     """``(hit, hit_nearby)`` ``(H, W)`` bool: cells with a return in them (occupied mass at its
     maximum) and cells within one cell of such a return (the 3 x 3 neighbourhood)."""
     hit = evidence.occupied >= params.occupied_mass
-    return hit, neighbourhood_min(jnp.where(hit, 0.0, 1.0)) < 0.5
+    return hit, _within_one_cell(hit)
+
+
+def _within_one_cell(mask):
+    """``(H, W)`` bool: cells with a True cell of ``mask`` in their 3 x 3 neighbourhood."""
+    return neighbourhood_min(jnp.where(mask, 0.0, 1.0)) < 0.5
 
 
 def arrival_cells(hit, pred: Prediction, params: FilterParams):
@@ -399,11 +404,11 @@ def arrival_cells(hit, pred: Prediction, params: FilterParams):
     where unknown space was predicted, ``U_p > 0.5``, and no dynamic mass within a cell,
     ``D_p < 0.1``): a surface's first returns spread a cell beyond it (range noise, a face on a
     cell boundary, the evidence's range spread along a grazing beam), into cells a beam beside the
-    surface had just seen free. Followed through the scans
-    (small grid, the approach scene with a 10 m/s ego, seed 0): passing an occluder, the ego saw
-    the cells beyond its back face free from the face's own plane, then the face from behind; its
-    returns fell on both sides of the cell boundary it lies on, the conflict saturated the motion
-    evidence, and 9 of the face's cells, revealed out of unknown space, were born dynamic (D 0.8).
+    surface had just seen free. Followed through the scans (small grid, the approach scene with a
+    10 m/s ego, seed 0): passing an occluder, the ego saw the cells beyond its back face free from
+    the face's own plane, then the face from behind; its returns fell on both sides of the cell
+    boundary it lies on, the conflict saturated the motion evidence, and 9 of the face's cells,
+    revealed out of unknown space, were born dynamic (D 0.8).
     A moving object's arrivals are at its front, which enters free space beside cells it covered
     the scan before; where its particles predict dynamic mass next to a revealed cell, that cell
     may be its next part, so the guard leaves those arrivals alone. A car coming out of a shadow,
@@ -413,7 +418,7 @@ def arrival_cells(hit, pred: Prediction, params: FilterParams):
         return hit
     no_dynamic_near = neighbourhood_min(-pred.dynamic) > -0.1
     revealed = hit & (pred.unknown > 0.5) & no_dynamic_near
-    return hit & (neighbourhood_min(jnp.where(revealed, 0.0, 1.0)) > 0.5)
+    return hit & ~_within_one_cell(revealed)
 
 
 def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
@@ -426,9 +431,8 @@ def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, p
     occupied (and the first returns of a surface that a scan reveals, spread into the cells
     beside it that were just seen free, do not count: `arrival_cells`). The conflict counts in its
     block's neighbourhood (the cells a vehicle's new surface occupies lie near the cells it left or
-    entered), above ``motion_conflict_low``
-    (weaker conflict is the noise of object edges), saturates at ``motion_conflict_high`` and is
-    remembered with time constant ``motion_memory_s``.
+    entered), above ``motion_conflict_low`` (weaker conflict is the noise of object edges),
+    saturates at ``motion_conflict_high`` and is remembered with time constant ``motion_memory_s``.
     """
     # Arrivals count only in cells with a return in them (occupied mass at its maximum): the
     # range spread of the evidence reaches a cell or so beyond an object's face, where free
