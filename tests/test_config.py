@@ -191,6 +191,21 @@ def test_a_config_without_the_reveal_guard_reads_back_without_it():
     assert config_from_json(stored_off).filter.reveal_guard is False
 
 
+def test_a_config_without_the_edge_velocitys_residual_test_reads_back_without_it():
+    """``edge_max_residual`` (0.3 by default) is stored; a stored config without it (every dataset
+    built before it) reads back with the test off (0), and a config with it off stores what it
+    stored before; without the edge velocity it is left out with the other edge fields."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    on = BuildConfig()
+    off = dataclasses.replace(on, filter=on.filter.replace(edge_max_residual=0.0))
+    no_edges = dataclasses.replace(on, filter=on.filter.replace(edge_velocity=False))
+    stored_on, stored_off = json.loads(on.to_json()), json.loads(off.to_json())
+    assert stored_on["filter"]["edge_max_residual"] == 0.3 and "edge_max_residual" not in stored_off["filter"]
+    assert "edge_max_residual" not in json.loads(no_edges.to_json())["filter"]
+    assert config_from_json(stored_on) == on and config_from_json(stored_off) == off
+    assert config_from_json(stored_off).filter.edge_max_residual == 0.0
+
+
 def test_a_config_from_the_gates_first_version_reads_back_with_its_time_constant():
     """The gate's time constant came after the gate: a stored config with the gate but without
     ``vacancy_arrival_time_s`` ran it with 1 s (the motion memory's default then) and reads back

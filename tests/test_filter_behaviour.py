@@ -360,6 +360,43 @@ def test_edge_velocity_recovers_the_velocity_of_moving_edges(velocity, max_media
     assert np.allclose(v_ref[both], v[both], atol=1e-3)
 
 
+def test_an_edge_velocity_that_misses_its_own_constraints_is_not_valid():
+    """Constraints that disagree still solve to a velocity; with ``edge_max_residual`` (the
+    default) it is valid only where it meets them, and the edges of a moving box keep theirs."""
+    from dogm_jax.filter import dogm, reference
+
+    def constraints(normals_s_per_m, weights):
+        g, w = np.asarray(normals_s_per_m, np.float32), np.asarray(weights, np.float32)
+        gx, gy = g[:, 0], g[:, 1]
+        means = [np.average(q, weights=w) for q in (gx * gx, gy * gy, gx * gy, gx, gy)]
+        return dogm.EdgeConstraints(jnp.full((1, 1), w.sum()), jnp.asarray(means, jnp.float32).reshape(1, 1, 5))
+
+    params = FilterParams(grid=GridSpec(-15.0, 15.0, -15.0, 15.0, 0.2), num_particles=2**10, num_birth_particles=2**8)
+    off = params.replace(edge_max_residual=0.0)
+    # Two blocks of a front at 7 m/s along x: they agree.
+    agree = constraints([(1 / 7, 0.0), (1 / 7, 0.0)], [4.0, 4.0])
+    # The same front beside edges that pass at 1 m/s along the same normal (a rear's departures,
+    # a flicker): least squares gives 1.1 m/s, which neither edge moves at.
+    disagree = constraints([(1 / 7, 0.0), (1.0, 0.0)], [4.0, 4.0])
+    for c, expected_valid in ((agree, True), (disagree, False)):
+        v, valid = dogm.edge_velocity(None, params, c)
+        v_off, valid_off = dogm.edge_velocity(None, off, c)
+        residual = float(dogm._edge_residual(c.moments, v[..., 0], v[..., 1])[0, 0])
+        print(f"velocity {np.asarray(v)[0, 0]} m/s, residual {residual:.3f}: valid {bool(valid[0, 0])} (without the test {bool(valid_off[0, 0])})")
+        assert bool(valid_off[0, 0]) and np.array_equal(np.asarray(v), np.asarray(v_off))
+        assert bool(valid[0, 0]) == expected_valid
+    # (6.7 m/s: the solve's ridge of 1e-3 (s/m)^2 shrinks a lone normal's speed a little.)
+    assert np.allclose(np.asarray(dogm.edge_velocity(None, params, agree)[0])[0, 0], (7.0, 0.0), atol=0.4)
+    # A moving box's edges: the test keeps most of the blocks valid without it, the NumPy twin agrees.
+    for velocity in ((7.0, 0.0), (4.0, 4.0)):
+        ages = _edge_ages(params, velocity)
+        valid = np.asarray(jax.jit(dogm.edge_velocity)(jnp.asarray(ages), params)[1])
+        valid_off = np.asarray(jax.jit(dogm.edge_velocity)(jnp.asarray(ages), off)[1])
+        print(f"box at {velocity} m/s: {valid.sum()} of {valid_off.sum()} valid blocks keep their edge velocity")
+        assert not (valid & ~valid_off).any() and valid.sum() >= 0.8 * valid_off.sum()
+        assert np.mean(reference.edge_velocity(ages, params)[1] != valid) <= 0.02
+
+
 def test_the_edge_velocity_changes_only_the_newborn_velocities():
     """One step from the same state and random numbers, with and without the edge velocity: the
     masses and the event ages are the same, the newborn particles' velocities are not. (Off, the

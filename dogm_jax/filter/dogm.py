@@ -61,7 +61,8 @@ remembers when occupancy last arrived in it out of predicted free space and when
 the times of these events form a surface whose gradient, fitted per block, is the inverse normal
 velocity of the edge that passed (``v . g = 1``); the constraints of a block's neighbourhood
 (front, rear and sides have different normals) are solved for ``v``, and newborn particles where
-that is valid are born near it. Occupancy out of unknown space (shadows, roofs) makes no events.
+that is valid (and meets its constraints: ``edge_max_residual``) are born near it. Occupancy out
+of unknown space (shadows, roofs) makes no events.
 The same constraints are a velocity measurement of the persistent particles (`edge_likelihood`,
 on by default): the occupancy confirms every speed that keeps a particle on a car's body, so
 born slow, particles lingered there for L / dv; they are reweighted by how well their velocity
@@ -661,7 +662,8 @@ def edge_velocity(edge_age, params: FilterParams, constraints: EdgeConstraints |
       constraints: `edge_constraints` of ``edge_age``, if the caller has them already.
     Returns:
       ``(velocity (Hc, Wc, 2) m/s, valid (Hc, Wc) bool)``: valid where the constraints weigh at
-      least ``edge_min_events`` and the speed is within (0.5, ``max_speed_mps``) m/s.
+      least ``edge_min_events``, the speed is within (0.5, ``max_speed_mps``) m/s and, with
+      ``edge_max_residual > 0``, the velocity meets its constraints (`_edge_residual` below it).
     """
     if constraints is None:
         constraints = edge_constraints(edge_age, params)
@@ -673,6 +675,12 @@ def edge_velocity(edge_age, params: FilterParams, constraints: EdgeConstraints |
     vy = (a * m[..., 4] - c * m[..., 3]) / det
     speed = jnp.hypot(vx, vy)
     valid = (weight >= params.edge_min_events) & (speed > 0.5) & (speed < params.max_speed_mps)
+    # Constraints that disagree (the flicker of a side face, a rear's departures, a front beside
+    # them) still solve to a velocity, often a wrong one (followed on the crossing car: 1.2 or
+    # 11 m/s beside a front's 7.0), and newborns were born at it. A velocity that does not meet
+    # its own constraints is no measurement.
+    meets = _edge_residual(m, vx, vy) < params.edge_max_residual
+    valid = valid & ((params.edge_max_residual <= 0.0) | meets)
     return jnp.stack([vx, vy], -1), valid
 
 

@@ -110,6 +110,12 @@ class FilterParams:
         block that makes its edge velocity valid (> 0).
       edge_min_fit: R^2 a block's plane fit of the event times needs, in [0, 1). Newborn
         particles where the edge velocity is valid are born at it (``informed_birth_std_mps``).
+      edge_max_residual: the edge velocity is valid only where it meets the constraints it was
+        solved from: their mean squared relative normal-speed error ``mean_w (g . v - 1)^2`` at
+        it below this (>= 0; 0: no such test, the filter from before it). Inconsistent
+        constraints (a side face's flicker, a rear's departures) solve to wrong velocities.
+        Where it is not valid, newborns fall back on the local mean or the prior, and the edge
+        likelihood (which applies where it is valid) leaves the particles alone.
       edge_likelihood_std (static): the edge constraints as a velocity measurement of the
         persistent particles (`dogm.edge_likelihood`): the std of a particle's normal-speed
         error relative to the edges' normal speed (0.15: 15 %); 0 switches it off (the filter
@@ -160,6 +166,7 @@ class FilterParams:
     edge_window_s: float = 0.6
     edge_min_events: float = 3.0
     edge_min_fit: float = 0.5
+    edge_max_residual: float = 0.3
     edge_likelihood_std: float = 0.15
     edge_likelihood_floor: float = 0.1
     edge_likelihood_gate: float = 0.3
@@ -181,7 +188,7 @@ class FilterParams:
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
             "vacancy_arrival_gate": fraction, "vacancy_arrival_time_s": positive,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
-            "edge_min_fit": number(0, 1, hi_open=True), "edge_likelihood_std": non_negative,
+            "edge_min_fit": number(0, 1, hi_open=True), "edge_max_residual": non_negative, "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
         }, skip_unless_concrete=tuple(f.name for f in dataclasses.fields(self) if f.name not in _STATIC_FIELDS))
         if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
@@ -206,15 +213,15 @@ class FilterParams:
 
 
 LIKELIHOOD_FIELDS = ("edge_likelihood_std", "edge_likelihood_floor", "edge_likelihood_gate")
-EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_events", "edge_min_fit") + LIKELIHOOD_FIELDS
+EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_events", "edge_min_fit", "edge_max_residual") + LIKELIHOOD_FIELDS
 TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate
-# or the reveal guard without them (see `read_stored_fields` for the edge likelihood and the
-# gate's time constant).
+# or the reveal guard or the edge velocity's residual test without them (see `read_stored_fields`
+# for the edge likelihood and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
-                       "reveal_guard": False}
+                       "reveal_guard": False, "edge_max_residual": 0.0}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -237,7 +244,8 @@ def stored_fields(fields: dict) -> dict:
     without the edge velocity its parameters change nothing and are left out; so is every field
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
-    before it, whose time constant is then left out too; no reveal guard) and, with a zero
+    before it, whose time constant is then left out too; no reveal guard; a zero
+    ``edge_max_residual``) and, with a zero
     ``edge_likelihood_std``, the edge likelihood's fields, so a dataset or a run of the filter
     without them has the config (and the digests) of one from before they existed.
     `read_stored_fields` reads such a config back."""

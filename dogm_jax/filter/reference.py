@@ -132,7 +132,15 @@ def _edge_fit(edge_age, params: FilterParams):
     vx, vy = (d * bx - c * by) / det, (a * by - c * bx) / det
     speed = np.hypot(vx, vy)
     valid = (weight >= params.edge_min_events) & (speed > 0.5) & (speed < params.max_speed_mps)
+    if params.edge_max_residual > 0:
+        valid = valid & (_edge_residual(moments, vx, vy) < f32(params.edge_max_residual))
     return np.stack([vx, vy], -1).astype(f32), valid, moments
+
+
+def _edge_residual(m, vx, vy):
+    """``mean_w (g . v - 1)^2`` of velocities against the constraints' moments ``(..., 5)``."""
+    gxx, gyy, gxy, gx, gy = np.moveaxis(m, -1, 0)
+    return np.maximum(gxx * vx * vx + gyy * vy * vy + 2 * gxy * vx * vy - 2 * (gx * vx + gy * vy) + 1, 0)
 
 
 def systematic_indices(weights, num_samples, u0):
@@ -246,14 +254,10 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
 
     if uses_edge_likelihood(params):
         # --- edge likelihood: the persistent particles tested against the edges' normal speeds ---
-        def residual(m, vx_, vy_):
-            gxx, gyy, gxy, gx, gy = np.moveaxis(m, -1, 0)
-            return np.maximum(gxx * vx_ * vx_ + gyy * vy_ * vy_ + 2 * gxy * vx_ * vy_ - 2 * (gx * vx_ + gy * vy_) + 1, 0)
-
-        gate = residual(edge_moments, near_velocity[..., 0], near_velocity[..., 1]) < f32(params.edge_likelihood_gate) ** 2
+        gate = _edge_residual(edge_moments, near_velocity[..., 0], near_velocity[..., 1]) < f32(params.edge_likelihood_gate) ** 2
         used = (edge_valid & (gate | (near_mass <= params.informed_birth_min_mass))).reshape(-1)[block]
         pvx, pvy = np.where(alive, vx, 0), np.where(alive, vy, 0)
-        q = residual(edge_moments.reshape(-1, 5)[block], pvx, pvy)
+        q = _edge_residual(edge_moments.reshape(-1, 5)[block], pvx, pvy)
         likelihood = np.where(used, f32(params.edge_likelihood_floor) + np.exp(-q / (2 * f32(params.edge_likelihood_std) ** 2)), 1)
         cell_mass = np.bincount(cell, weights=persistent_weight, minlength=num_cells)
         cell_tested = np.bincount(cell, weights=persistent_weight * likelihood, minlength=num_cells)
