@@ -218,20 +218,23 @@ TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate
-# or the reveal guard or the edge velocity's residual test without them (see `read_stored_fields`
-# for the edge likelihood and the gate's time constant).
+# or the reveal guard without them (see `read_stored_fields` for the edge likelihood, the edge
+# velocity's residual test and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
-                       "reveal_guard": False, "edge_max_residual": 0.0}
+                       "reveal_guard": False}
 
 
 def read_stored_fields(fields: dict) -> dict:
     """The inverse of `stored_fields`: a stored config's fields with the absent ones that matter
     filled in (`ABSENT_FIELD_VALUES`; and a config with the edge velocity but without the edge
-    likelihood's fields ran the filter from before it, ``edge_likelihood_std = 0``; one with the
+    likelihood's fields ran the filter from before it, ``edge_likelihood_std = 0``, and one
+    without ``edge_max_residual`` the edge velocity without its residual test, 0; one with the
     gate but without its time constant ran it with 1 s). The others keep their defaults."""
     fields = {**ABSENT_FIELD_VALUES, **fields}
     if fields["edge_velocity"] and "edge_likelihood_std" not in fields:
         fields["edge_likelihood_std"] = 0.0
+    if fields["edge_velocity"] and "edge_max_residual" not in fields:
+        fields["edge_max_residual"] = 0.0
     if fields["vacancy_arrival_gate"] != 0.0 and "vacancy_arrival_time_s" not in fields:
         # The gate's first version: its time constant was the motion memory's (1 s); its beta
         # came from the motion evidence alone, which no setting of this filter reproduces.
@@ -244,10 +247,10 @@ def stored_fields(fields: dict) -> dict:
     without the edge velocity its parameters change nothing and are left out; so is every field
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
-    before it, whose time constant is then left out too; no reveal guard; a zero
-    ``edge_max_residual``) and, with a zero
-    ``edge_likelihood_std``, the edge likelihood's fields, so a dataset or a run of the filter
-    without them has the config (and the digests) of one from before they existed.
+    before it, whose time constant is then left out too; no reveal guard), a zero
+    ``edge_max_residual`` and, with a zero ``edge_likelihood_std``, the edge likelihood's
+    fields, so a dataset or a run of the filter without them has the config (and the digests)
+    of one from before they existed.
     `read_stored_fields` reads such a config back."""
     left_out = () if fields.get("edge_velocity", True) else EDGE_FIELDS
     if fields.get("vacancy_arrival_gate", 0.0) == 0.0:
@@ -255,6 +258,8 @@ def stored_fields(fields: dict) -> dict:
     left_out += tuple(name for name, absent in ABSENT_FIELD_VALUES.items() if fields.get(name, absent) == absent)
     if fields.get("edge_likelihood_std", 0.0) == 0.0:
         left_out += LIKELIHOOD_FIELDS
+    if fields.get("edge_max_residual", 0.0) == 0.0:
+        left_out += ("edge_max_residual",)
     return {name: value for name, value in fields.items() if name not in left_out}
 
 
