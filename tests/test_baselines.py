@@ -145,6 +145,7 @@ def test_ogm_predictor_fits_one_batch(kind):
     assert losses[-1] < 0.6 * losses[0]
 
 
+@pytest.mark.slow
 def test_persistence_and_evaluation_driver(tiny_dataset):
     root, _ = tiny_dataset
     val = SequenceDataset(root, "val")

@@ -87,6 +87,7 @@ def run_script(module, *args, cwd):
                           timeout=300)
 
 
+@pytest.mark.slow
 def test_scripts_run_from_any_folder_with_plain_help_and_one_line_errors(tmp_path):
     # Outside the repository: `experiments` is installed with the package.
     help_text = run_script("experiments.train", "--help", cwd=tmp_path)

@@ -152,6 +152,7 @@ def sumo_tiny_dataset(tmp_path_factory):
     return root, config, build_dataset(config, root, progress=lambda line: None)
 
 
+@pytest.mark.slow
 def test_a_dataset_builds_on_the_sumo_world_with_its_traffic_fields(sumo_tiny_dataset):
     root, config, manifest = sumo_tiny_dataset
     train = SequenceDataset(root, "train")

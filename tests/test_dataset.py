@@ -290,6 +290,7 @@ def test_the_mirror_augmentation_mirrors_half_the_sequences_whatever_the_batchin
         check_mirrorable(GridSpec(-10.0, 50.0, -20.0, 30.0, 1.0))
 
 
+@pytest.mark.slow
 def test_batched_filtering_agrees_with_one_window_at_a_time():
     """vmap over windows vs one window per call.
 

@@ -21,6 +21,7 @@ from dogm_jax.data.schema import file_sha256
 quiet = dict(progress=lambda line: None)
 
 
+@pytest.mark.slow
 def test_a_resume_with_another_config_refuses_naming_the_difference(tiny_dataset, tmp_path):
     root, _ = tiny_dataset
     part = tmp_path / "part"

@@ -34,6 +34,7 @@ def run_python(code: str, timeout=600) -> str:
     return out.stdout.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_a_scene_is_the_same_first_after_any_other_type_and_in_a_fresh_process():
     fresh = run_python("from test_determinism import record_digest; print(record_digest('urban'))".replace(
         "from test_determinism", "import sys; sys.path.insert(0, 'tests'); from test_determinism"))

@@ -59,8 +59,11 @@ def environment(devices: int) -> dict:
     # programs. The 2-process runs must leave it alone (`distributed.initialize` turns it off).
     env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
     env["JAX_PLATFORMS"] = "cpu"
+    # LLVM at -O0: these runs are compile-bound (a tiny model, 6 steps; 471 -> 337 s for this
+    # test on the 2-core CPU), and the bit-exact comparisons are between runs with the same flag.
+    env["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
     if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
     return env
 
 
@@ -110,6 +113,7 @@ def config_file(tiny_dataset, tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_multi_process_training_equals_one_process(config_file, tmp_path):
     config = load_experiment(str(config_file), [])
     chain = tmp_path / "chain"
@@ -169,7 +173,8 @@ def test_multi_process_training_equals_one_process(config_file, tmp_path):
     # Measured (jax 0.10.2, the tiny dataset of the filter with the arrival gate's second
     # version): 32 % of the values differ by > 1e-6 (under 1 % on the data of the filter before),
     # 0.30 % by > lr / 10, 0.16 % by > lr / 2, max 5.4e-3; losses within 2.2e-6 relative. Under
-    # jax 0.12.1 on the same data: 0.2 % by > 1e-6, 0.17 % by > lr / 10, max 2.7e-3.
+    # jax 0.12.1 on the same data: 0.2 % by > 1e-6, 0.17 % by > lr / 10, max 2.7e-3. With the
+    # subprocesses' LLVM at -O0 (jax 0.10.2): 0.21 % by > 1e-6, 0.18 % by > lr / 10, max 5.4e-3.
     lr = config.train.learning_rate
     params_chain = np.concatenate([a.ravel() for a in chained])
     params_one = np.concatenate([a.ravel() for a in one_device])

@@ -181,6 +181,7 @@ def test_setup_reads_the_config_files_and_rejects_bad_budgets():
         common.variant(setup, "transformer")
 
 
+@pytest.mark.slow
 def test_a_training_stopped_by_a_signal_is_not_a_trained_model(tiny_setup):
     train_config = dataclasses.replace(tiny_setup.base.train, epochs=None, max_steps=3)
     setup = dataclasses.replace(tiny_setup, base=dataclasses.replace(tiny_setup.base, train=train_config))

@@ -228,6 +228,7 @@ def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_param
     assert static_dynamic < 0.01
 
 
+@pytest.mark.slow
 def test_the_vacancy_arrival_gate_keeps_a_sliding_side_face_dynamic(check_params):
     """A crossing car's side face slides along itself: every cell along it stays measured occupied
     while its dynamic mass moves on. Without the gate that mass returned as static (vacated) or
@@ -247,6 +248,7 @@ def test_the_vacancy_arrival_gate_keeps_a_sliding_side_face_dynamic(check_params
     assert share_on >= share_off + 0.15
 
 
+@pytest.mark.slow
 def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(check_params):
     """One step from the same state and random numbers, with and without the edge likelihood
     (`dogm.edge_likelihood`): the grids and the event ages are the same (only the velocity
@@ -397,6 +399,7 @@ def test_an_edge_velocity_that_misses_its_own_constraints_is_not_valid():
         assert np.mean(reference.edge_velocity(ages, params)[1] != valid) <= 0.02
 
 
+@pytest.mark.slow
 def test_the_edge_velocity_changes_only_the_newborn_velocities():
     """One step from the same state and random numbers, with and without the edge velocity: the
     masses and the event ages are the same, the newborn particles' velocities are not. (Off, the

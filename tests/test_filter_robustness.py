@@ -68,6 +68,7 @@ def test_invariants_hold_over_hundreds_of_hostile_steps(small_params, simulate_s
     assert float(np.max(images[-1, ..., 2])) > 0.5
 
 
+@pytest.mark.slow
 def test_vmap_over_a_batch_equals_each_sequence(small_params, simulate_small):
     seqs = [
         simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0)), 6),

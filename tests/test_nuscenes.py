@@ -226,6 +226,7 @@ def test_the_index_is_cached_as_data_keyed_by_the_tables_contents(tiny_nuscenes,
     assert "scene-0062" in nuscenes.NuScenesSource(copy, VERSION, cache_dir=tmp_path).scene_names()
 
 
+@pytest.mark.slow
 def test_a_dataset_builds_from_nuscenes_through_make_dataset(tiny_nuscenes, tmp_path):
     from dogm_jax.data.loader import SequenceDataset
     from experiments import make_dataset

@@ -40,6 +40,7 @@ def model():
     return steps.create_state(CONFIG.model, make_tx(CONFIG.train), seed=3)
 
 
+@pytest.mark.slow
 def test_online_step_is_the_filter_the_dataset_frame_and_the_model(stream, model):
     seq, masks, map_image = stream
     graphdef, train_state = model

@@ -159,6 +159,7 @@ def test_bad_configs_and_names_fail_clearly():
         SimSource(1).load_scene("sim-0042")
 
 
+@pytest.mark.slow
 def test_filter_on_a_simulated_street():
     """Moving vehicles end dynamic-dominant; parked cars and buildings static-dominant."""
     config = short_config("urban", duration_s=2.5, lidar=LidarSpec(num_rings=32, num_azimuth=1084, dropout=0.02))

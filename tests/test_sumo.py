@@ -63,6 +63,7 @@ def sumo_digest(scene_type: str, seed: int = 4) -> str:
     return hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()
 
 
+@pytest.mark.slow
 def test_a_sumo_scene_is_identical_by_seed_after_other_scenes_and_in_a_fresh_process():
     fresh = run_python("import sys; sys.path.insert(0, 'tests'); from test_sumo import sumo_digest; print(sumo_digest('sumo-grid'))")
     first = sumo_digest("sumo-grid")
@@ -74,6 +75,7 @@ def test_a_sumo_scene_is_identical_by_seed_after_other_scenes_and_in_a_fresh_pro
     assert sumo_digest("sumo-grid", seed=5) != first
 
 
+@pytest.mark.slow
 def test_demand_sets_the_regime_from_free_flow_to_queues():
     """The same network at low and high demand: more vehicles near the ego, slower; the freeway's
     traffic is all moving while town traffic queues at its junctions."""

@@ -42,6 +42,7 @@ def random_batch(rng, batch=2, size=32, density=0.1):
     }
 
 
+@pytest.mark.slow
 def test_block_shapes():
     rngs = nnx.Rngs(0)
     x = jnp.ones((2, 32, 32, 4))
@@ -69,6 +70,7 @@ def test_block_shapes():
         ForecasterConfig.quick(grid_size=30)
 
 
+@pytest.mark.slow
 def test_fast_layer_forms_compute_the_reference_layers():
     """The train step's faster forms are the same functions: `layers.UpConv` (stride 2 as a
     sub-pixel conv) against `nnx.ConvTranspose` from the same parameters, values and kernel
@@ -157,6 +159,7 @@ def test_loss_matches_a_hand_computation_and_kl_is_non_negative():
     assert float(grad[0, low]) == 0.0 and float(grad[0, 1 - low]) != 0.0
 
 
+@pytest.mark.slow
 def test_kl_warmup_ramps_the_kl_weight_inside_the_train_step():
     config = steps.LossConfig(lambda_kl=0.01, kl_warmup_steps=4)
     assert [float(config.at_step(s).lambda_kl) for s in (0, 1, 2, 4, 9)] == pytest.approx([0.0, 0.0025, 0.005, 0.01, 0.01])
@@ -193,6 +196,7 @@ def test_gradients_are_finite_and_a_tiny_batch_is_overfit():
     assert last < first / 5
 
 
+@pytest.mark.slow
 def test_same_seed_same_model_and_step():
     tx = optax.adam(1e-3)
     batch = random_batch(np.random.default_rng(3))
@@ -208,7 +212,7 @@ def test_same_seed_same_model_and_step():
 
 DATA_PARALLEL_SCRIPT = textwrap.dedent("""
     import os
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
     import jax, jax.numpy as jnp, numpy as np, optax
     from dogm_jax.models.forecaster import ForecasterConfig
     from dogm_jax.train import step as S
@@ -240,8 +244,11 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_pmap_sharded_jit_and_single_device_give_the_same_parameters():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    # LLVM at -O0 (the script sets it too): three compiles of the train step and one step each,
+    # so the compiles are nearly all of the time; the three are compared in the same process.
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0")
     result = subprocess.run([sys.executable, "-c", DATA_PARALLEL_SCRIPT], capture_output=True, text=True, env=env,
                             cwd=pathlib.Path(__file__).parent.parent, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -315,6 +322,7 @@ def test_the_loop_hands_the_mirror_augmentation_to_the_training_batches(tiny_dat
     assert seen == [("train", mirror)]
 
 
+@pytest.mark.slow
 def test_stop_restore_continue_equals_training_straight(tiny_dataset, straight_run, tmp_path):
     root, _ = tiny_dataset
     straight = experiment(root, max_steps=6)
@@ -328,6 +336,7 @@ def test_stop_restore_continue_equals_training_straight(tiny_dataset, straight_r
     assert logged_losses(straight_run) == logged_losses(part)
 
 
+@pytest.mark.slow
 def test_a_step_budget_takes_the_epochs_it_needs_and_is_never_cut_short(tiny_dataset, four_step_run, tmp_path):
     root, _ = tiny_dataset  # 1 step per epoch
     with pytest.raises(ConfigError, match="train.epochs 2 of 1 steps end the run at step 2: set train.epochs=none"):
@@ -340,6 +349,7 @@ def test_a_step_budget_takes_the_epochs_it_needs_and_is_never_cut_short(tiny_dat
     assert all(jnp.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
+@pytest.mark.slow
 def test_a_decaying_schedule_is_not_trained_on_to_another_budget(tiny_dataset, tmp_path):
     root, _ = tiny_dataset
     train(experiment(root, epochs=None, max_steps=2, schedule="cosine"), tmp_path / "run", log=lambda line: None)
@@ -362,6 +372,7 @@ def test_sigint_saves_a_checkpoint_and_stops(tiny_dataset, tmp_path):
     assert int(state.step) == 2 and record["epoch"] == 1 and record["batch"] == 1
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_path, monkeypatch):
     root, _ = tiny_dataset
     config = experiment(root, max_steps=2)
