@@ -210,6 +210,8 @@ def test_same_seed_same_model_and_step():
     assert not all(jnp.array_equal(a, b) for a, b in zip(results[0][0], results[2][0]))
 
 
+# Two CPU devices, and LLVM at -O0: three compiles of the train step and one step each, so the
+# compiles are nearly all of the time; the three are compared in the same process.
 DATA_PARALLEL_SCRIPT = textwrap.dedent("""
     import os
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
@@ -246,10 +248,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_pmap_sharded_jit_and_single_device_give_the_same_parameters():
-    # LLVM at -O0 (the script sets it too): three compiles of the train step and one step each,
-    # so the compiles are nearly all of the time; the three are compared in the same process.
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0")
-    result = subprocess.run([sys.executable, "-c", DATA_PARALLEL_SCRIPT], capture_output=True, text=True, env=env,
+    result = subprocess.run([sys.executable, "-c", DATA_PARALLEL_SCRIPT], capture_output=True, text=True,
                             cwd=pathlib.Path(__file__).parent.parent, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     line = next(text for text in result.stdout.splitlines() if text.startswith("MAXDIFF"))
