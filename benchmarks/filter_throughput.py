@@ -9,10 +9,11 @@ reported separately. Milliseconds are per grid update (a batch of 8 counts 8 upd
 
     python -m benchmarks.filter_throughput            # full table (a few minutes on 2 cores)
     python -m benchmarks.filter_throughput --quick    # 2^16 and 2^18, batch 1 only
-    python -m benchmarks.filter_throughput --log2-particles 18 --batches 1 --edge-velocity on no-likelihood off  # their cost
+    python -m benchmarks.filter_throughput --log2-particles 18 --batches 1 --edge-velocity on no-face-heading no-likelihood off  # their cost
 
-``--edge-velocity``: ``on`` is the default filter (the edge velocity and its likelihood),
-``no-likelihood`` the edge velocity without the edge likelihood, ``off`` neither.
+``--edge-velocity``: ``on`` is the default filter (the edge velocity and its likelihood, and the
+face heading), ``no-face-heading`` the default without the face heading, ``no-likelihood`` the
+edge velocity without the edge likelihood (and without the face heading), ``off`` none of them.
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ from dogm_jax.filter import FilterParams, dogm, reference
 from dogm_jax.sim import synthetic
 
 WARMUP_CALLS = 3
-EDGE_SETTINGS = {"on": {}, "no-likelihood": {"edge_likelihood_std": 0.0}, "off": {"edge_velocity": False}}
+EDGE_SETTINGS = {"on": {}, "no-face-heading": {"face_heading_concentration": 0.0},
+                 "no-likelihood": {"edge_likelihood_std": 0.0, "face_heading_concentration": 0.0},
+                 "off": {"edge_velocity": False, "face_heading_concentration": 0.0}}
 
 
 def median_ms(fn, repeats):

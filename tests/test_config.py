@@ -178,6 +178,19 @@ def test_a_config_without_the_vacancy_arrival_gate_keeps_the_digests_of_before_i
         stored = json.loads(module.get_config().data.to_json())["filter"]
         assert "vacancy_arrival_gate" not in stored and stored["motion_memory_s"] == 0.5 and "edge_velocity" not in stored
         assert "vacancy_arrival_time_s" not in stored and "reveal_guard" not in stored
+        assert "face_heading_concentration" not in stored
+
+
+def test_a_config_without_the_face_heading_reads_back_without_it():
+    """The face heading (on by default) is stored; a stored config without it (every dataset built
+    before it) reads back with it off, and a config with it off stores what it stored before."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    on = BuildConfig()
+    off = dataclasses.replace(on, filter=on.filter.replace(face_heading_concentration=0.0))
+    stored_on, stored_off = json.loads(on.to_json()), json.loads(off.to_json())
+    assert stored_on["filter"]["face_heading_concentration"] > 0 and "face_heading_concentration" not in stored_off["filter"]
+    assert config_from_json(stored_on) == on and config_from_json(stored_off) == off
+    assert config_from_json(stored_off).filter.face_heading_concentration == 0.0
 
 
 def test_a_config_without_the_reveal_guard_reads_back_without_it():

@@ -185,29 +185,27 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
 
 
 # The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s; >= 90 % of the
-# cells dynamic-dominant after 1 s) are asserted where they are met with a margin (receding,
-# oncoming, the crossing car seen by a static ego); the crossing car beside a moving ego (which
-# meets the speed target on average, by less than the seeds' spread), the approach scene's
-# crossing car and the turning car (a constant-velocity particle model lags the turn) are held
-# near what was measured. Measured (seeds 0-5; error / per-cell error after 2 s in m/s,
-# dynamic-dominant share after 1 s; jax 0.10.2, then jax 0.12.1): away 0.08 / 0.39, 1.00 (0.06 /
-# 0.40, 1.00); toward 0.39 / 0.56, 1.00 (0.39 / 0.56, 1.00); turning 1.78 / 1.89, 1.00 (1.82 /
-# 1.93, 1.00); crossing beside a moving ego 0.47 / 0.61, 0.85 (0.51 / 0.62, 0.84); crossing seen
-# by a static ego 0.27 / 0.43, 1.00 (0.29 / 0.44, 0.99); the approach scene's crossing car 0.78 /
-# 0.96, 0.92 (0.74 / 0.90, 0.92). Before the reveal guard (jax 0.10.2): crossing beside a moving
-# ego 0.40 / 0.52, 0.84; the approach scene 0.69 / 0.86, 0.91; the others within 0.01. With the
-# gate's first version (1 s, beta from the motion evidence alone; jax 0.10.2): crossing beside a
-# moving ego 0.36 / 0.53, 0.82; seen by a static ego 0.30 / 0.44, 0.85; the approach scene 0.71 /
-# 0.88, 0.92. Before the gate: 0.42 / 0.54, 0.73; 0.33 / 0.51, 0.71; 0.86 / 0.98, 0.47 (README).
+# cells dynamic-dominant after 1 s) are asserted where they are met (all but two), the turning
+# car's error and the dynamic-dominant share of the crossing car beside a moving ego near what
+# was measured. The error's truth is the body's velocity at each cell (`filter_check`: a turning
+# car's inner side and rear move otherwise than its centre). Measured with the face heading
+# (seeds 0-5, jax 0.10.2; error / per-cell error after 2 s in m/s, dynamic-dominant share after
+# 1 s): away 0.15 / 0.32, 1.00; toward 0.37 / 0.37, 1.00; turning 0.64 / 0.82, 1.00; crossing
+# beside a moving ego 0.14 / 0.54, 0.89; crossing seen by a static ego 0.13 / 0.31, 1.00; the
+# approach scene's crossing car 0.27 / 0.38, 0.93. Without it (the filter before, the same
+# truth): turning 1.54; against the centre's velocity, as measured before (jax 0.10.2 / 0.12.1):
+# away 0.08 / 0.39 (0.06 / 0.40); toward 0.39 / 0.56; turning 1.78 / 1.89 (1.82 / 1.93); crossing
+# beside a moving ego 0.47 / 0.61, 0.85 (0.51 / 0.62, 0.84); seen by a static ego 0.27 / 0.43;
+# the approach scene 0.78 / 0.96, 0.92 (0.74 / 0.90, 0.92). Earlier versions: the README.
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [
         ("away 12 m/s, ego 5 m/s", synthetic.vehicle_scene("away", 12.0, 5.0), 0.9, 0.5, 1.0),
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
-        ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 2.1, 2.2),
-        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.75, 0.55, 1.0),
+        ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 0.85, 1.0),
+        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.85, 0.5, 1.0),
         ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.9, 0.5, 1.0),
-        ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.85, 1.0, 1.2),
+        ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.9, 0.5, 1.0),
     ],
 )
 def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s,
@@ -286,15 +284,119 @@ def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(
     assert with_it < 0.75 * without
 
 
+@pytest.mark.parametrize("grid", [CHECK_GRID, GridSpec.paper()], ids=["0.2 m", "0.1 m"])
+def test_face_orientation_recovers_a_box_heading_modulo_90_degrees(grid):
+    """A car's outline at a given yaw, rasterised: the faces' orientation in the blocks along its
+    side and around its corner is the yaw modulo 90 degrees (the grid's rows run along -x and its
+    columns along -y: a mirrored frame would give -yaw), and a disc, with faces at every angle,
+    has little coherence (what it has is the staircase of its rasterised outline, along the grid's
+    axes). Measured: errors at most 3.5 / 2.1 degrees (0.2 / 0.1 m cells), coherence 0.54-1.00;
+    the disc 0.26 / 0.13."""
+    from dogm_jax.filter.dogm import face_orientation, motion_blocks
+    params = FilterParams(grid=grid)
+    b, _, wc = motion_blocks(params)
+    errors, coherences = [], []
+    for yaw_deg in (0.0, 12.0, 27.0, 41.0, -20.0, 63.0):
+        yaw = np.radians(yaw_deg)
+        box = jnp.asarray([[10.0, 2.0, yaw, 4.5, 1.9]], jnp.float32)
+        occupied = geometry.box_masks(grid, box)[0].astype(jnp.float32)
+        face = np.asarray(face_orientation(occupied, params))
+        # the blocks at the side's middle (1 m to its left) and at the front corner
+        for along, across in ((0.0, 0.95), (2.25, 0.95)):
+            x = 10.0 + along * np.cos(yaw) - across * np.sin(yaw)
+            y = 2.0 + along * np.sin(yaw) + across * np.cos(yaw)
+            row_f, col_f = grid.cell_of(np.asarray([x, y]))
+            re, im = face[int(row_f) // b, int(col_f) // b]
+            error = np.degrees((np.arctan2(im, re) / 4 - yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+            errors.append(abs(error))
+            coherences.append(np.hypot(re, im))
+            assert abs(error) < 4.0 and np.hypot(re, im) > 0.5, (yaw_deg, along, error, np.hypot(re, im))
+    xx, yy = grid.cell_centers(np)
+    disc = ((xx - 10.0) ** 2 + (yy - 2.0) ** 2 < 1.5**2).astype(np.float32)
+    row_f, col_f = grid.cell_of(np.asarray([10.0, 2.0]))
+    re, im = np.asarray(face_orientation(jnp.asarray(disc), params))[int(row_f) // b, int(col_f) // b]
+    print(f"{grid.resolution_m} m cells: heading error at most {max(errors):.1f} degrees, coherence "
+          f"{min(coherences):.2f}-{max(coherences):.2f}; a disc's coherence {np.hypot(re, im):.2f}")
+    assert np.hypot(re, im) < 0.35
+
+
+def test_the_check_measures_velocities_against_the_body_velocity_at_each_cell():
+    """`filter_check.body_velocities`: a straight car's cells all move at its velocity; a turning
+    one's at ``v + omega x (p - c)``: its left side slower in a left turn, its front swinging left."""
+    from dogm_jax.eval.filter_check import body_velocities
+    box = np.asarray([10.0, 2.0, 0.0, 4.5, 1.9], np.float32)
+    straight = body_velocities(CHECK_GRID, box, np.asarray([7.0, 0.0]), 0.0)
+    np.testing.assert_allclose(straight, np.broadcast_to([7.0, 0.0], straight.shape))
+    turning = body_velocities(CHECK_GRID, box, np.asarray([7.0, 0.0]), 0.35)
+    x, y = CHECK_GRID.cell_centers(np)
+    for px, py, expected in ((10.1, 3.1, (7.0 - 0.35 * 1.0, 0.35 * 0.0)), (12.1, 2.1, (7.0 - 0.35 * 0.0, 0.35 * 2.0))):
+        row, col = int(np.argmin(np.abs(x[:, 0] - px))), int(np.argmin(np.abs(y[0] - py)))
+        rx, ry = x[row, 0] - 10.0, y[0, col] - 2.0
+        np.testing.assert_allclose(turning[row, col], [7.0 - 0.35 * ry, 0.35 * rx], rtol=1e-5)
+        np.testing.assert_allclose(turning[row, col], expected, atol=0.04)
+
+
+def test_face_heading_likelihood_keeps_headings_along_or_across_the_faces():
+    """1 for a heading along the faces, across them or backwards, ``exp(-2 kappa c)`` at 45
+    degrees off, and 1 for particles too slow to have a heading; the NumPy twin agrees."""
+    from dogm_jax.filter import reference
+    from dogm_jax.filter.dogm import Particles, face_heading_likelihood
+    params = FilterParams(face_heading_concentration=6.0)
+    psi, coherence = np.radians(20.0), 0.7
+    headings = psi + np.radians([0.0, 90.0, 180.0, -90.0, 45.0, 10.0, 0.0])
+    speeds = np.asarray([7.0, 7.0, 7.0, 7.0, 7.0, 7.0, 0.5])
+    vx, vy = (speeds * np.cos(headings)).astype(np.float32), (speeds * np.sin(headings)).astype(np.float32)
+    orientation = jnp.asarray([[[coherence * np.cos(4 * psi), coherence * np.sin(4 * psi)]]], jnp.float32)
+    n = len(vx)
+    particles = Particles(jnp.zeros(n), jnp.zeros(n), jnp.asarray(vx), jnp.asarray(vy), jnp.zeros(n), jnp.ones(n))
+    likelihood = np.asarray(face_heading_likelihood(particles, jnp.zeros(n, jnp.int32), orientation, params))
+    expected = np.exp(6.0 * coherence * (np.cos(4 * (headings - psi)) - 1))
+    expected[-1] = 1.0
+    np.testing.assert_allclose(likelihood, expected, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(likelihood[:4], 1.0, rtol=1e-5)
+    assert likelihood[4] == pytest.approx(np.exp(-2 * 6.0 * coherence), rel=1e-4)
+    twin = reference.face_heading_likelihood(vx, vy, np.repeat(np.asarray(orientation).reshape(1, 2), n, 0), params)
+    np.testing.assert_allclose(twin, likelihood, rtol=1e-5)
+
+
+def test_the_face_heading_moves_velocities_inside_cells_and_tracks_a_turning_car(check_params):
+    """One step with and without the face heading from the same state and random numbers: the
+    grids and event ages are equal (it only reweights particles inside their cells). Over seeds
+    0-5 the turning car's error after 2 s is far below the straight particles' lag without it
+    (1.78 m/s: the occupancy confirms every heading that keeps a particle on the car's body,
+    and nothing else measured the heading)."""
+    from dogm_jax.filter import draw_step_noise, step_with_noise
+    scene = synthetic.vehicle_scene("turning", 7.0, 0.0)
+    off_params = check_params.replace(face_heading_concentration=0.0)
+    seq = synthetic.simulate(scene.world, 16, 0.1, jax.random.key(0), CHECK_LIDAR, ego_velocity=scene.ego_velocity)
+    state, _ = run(init(off_params), seq.points[:15], seq.mask[:15], seq.sensor_poses[:15], seq.dts[:15], off_params, jax.random.key(1))
+    args = (seq.points[15], seq.mask[15], seq.sensor_poses[15], seq.dts[15])
+    noise = draw_step_noise(jax.random.key(2), check_params)
+    on, _ = jax.jit(step_with_noise)(state, *args, check_params, noise)
+    off, _ = jax.jit(step_with_noise)(state, *args, off_params, noise)
+    for name in ("free", "static", "dynamic", "unknown", "edge_age"):
+        assert np.array_equal(np.asarray(getattr(on, name)), np.asarray(getattr(off, name))), name
+    assert not np.array_equal(np.asarray(on.particles.vx), np.asarray(off.particles.vx))
+    with_it, without = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (check_params, off_params))
+    error, error_off = (np.mean([r.mean_velocity_error[20] for r in rs]) for rs in (with_it, without))
+    cell_error = np.mean([r.cell_velocity_error[20] for r in with_it])
+    print(f"turning 7 m/s (seeds {SEEDS}): error after 2 s {error:.2f} m/s with the face heading (per cell {cell_error:.2f}), "
+          f"{error_off:.2f} without")
+    assert error < 0.6 * error_off
+    assert cell_error < 1.0
+
+
 def test_a_turn_rate_state_tracks_a_turning_car(check_params):
     """With coordinated-turn particles (each turns its velocity at a rate of its own, a random
     walk) the turning car's velocity lags the turn far less than with straight-moving ones
-    (1.78 m/s after 2 s, the test above), and with the edge likelihood picking the right turn
-    rates it meets the issue's targets. Measured with seeds 0-5: 0.41 m/s, per cell 0.77 (jax
-    0.10.2; 0.40 / 0.78 with jax 0.12.1; 1.00 / 1.19 with seed 0 before the edge likelihood);
-    asserted below 0.6 / 1.0.
-    Off by default: it costs the straight cars (README)."""
-    params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5)
+    (1.54 m/s after 2 s without the face heading, 0.64 with it: the test above), and with the edge
+    likelihood picking the right turn rates it meets the issue's targets. Measured with seeds
+    0-5 against the body's velocity at each cell: 0.43 m/s, per cell 0.75 (jax 0.10.2; against
+    the centre's velocity, as measured before: 0.41 / 0.77, and 0.40 / 0.78 with jax 0.12.1);
+    asserted below 0.6 / 1.0. Without the face heading: with it the turning particles do worse
+    (0.78 / 0.97): it pulls every heading onto the body's axis, while a turning body's ends move
+    across it (the README). Off by default: it costs the straight cars (README)."""
+    params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5, face_heading_concentration=0.0)
     results = [check_scene(params, synthetic.vehicle_scene("turning", 7.0, 0.0), lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
     dynamic_1s = np.mean([r.moving_dynamic_share[10] for r in results])
     error_2s = np.mean([r.mean_velocity_error[20] for r in results])

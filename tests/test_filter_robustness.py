@@ -84,18 +84,20 @@ def test_vmap_over_a_batch_equals_each_sequence(small_params, simulate_small):
         chex.assert_trees_all_close(out_b.image[i], out_i.image, atol=1e-5)
 
 
-@pytest.mark.parametrize("turn_rate_noise, edge_likelihood_std", [(0.0, 0.15), (0.5, 0.15), (0.0, 0.0)])
+@pytest.mark.parametrize("turn_rate_noise, edge_likelihood_std, face_heading", [(0.0, 0.15, 6.0), (0.5, 0.15, 6.0), (0.0, 0.0, 0.0),
+                                                                              (0.0, 0.0, 6.0)])
 def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_params, simulate_small, turn_rate_noise,
-                                                                         edge_likelihood_std):
+                                                                         edge_likelihood_std, face_heading):
     """Step by step from the same state and noise, the grids agree (with straight-moving
-    particles, the default, and with turning ones; with the edge likelihood, the default, and
-    without it).
+    particles, the default, and with turning ones; with the edge likelihood and the face heading,
+    the default, without both, and with the face heading alone).
 
     float32 sums run in a different order in XLA and NumPy, so a rare discrete decision (a
     particle exactly on a cell edge, a resampling count at a boundary) can flip. We allow at most
     0.1% of cells to differ by more than 1e-4 in one step, and 2e-3 in the total masses.
     """
-    params = small_params.replace(turn_rate_noise_rad_per_sqrt_s=turn_rate_noise, edge_likelihood_std=edge_likelihood_std)
+    params = small_params.replace(turn_rate_noise_rad_per_sqrt_s=turn_rate_noise, edge_likelihood_std=edge_likelihood_std,
+                                  face_heading_concentration=face_heading)
     seq = simulate_small(box_world((12.0, 2.0, 0.0, 4.5, 1.9, 1.6, 6.0, 0.0), (15.0, -6.0, 0.0, 10.0, 0.5, 3.0, 0.0, 0.0)), 8)
     jit_step = jax.jit(step_with_noise)
     from dogm_jax.filter.dogm import block_index, edge_velocity

@@ -9,7 +9,10 @@ Runs the filter over a `synthetic.CheckScene` whose truth is known and measures,
 - moving vehicles: the share of observed cells that is dynamic-dominant (D > S); the speed of the
   vehicle's D-weighted mean velocity and its error against the truth; the D-weighted mean of
   the per-cell velocity errors; the velocity spread inside the vehicle (D-weighted mean of the
-  per-cell standard deviation ``sqrt(var_x + var_y)``).
+  per-cell standard deviation ``sqrt(var_x + var_y)``). The truth of a cell is the velocity of
+  the vehicle's body there, ``v + omega x (p - c)`` (a turning car's inner side and its rear,
+  which swings out, move otherwise than its centre: 0.3-0.8 m/s at 0.35 rad/s), and the mean's
+  truth is the same D-weighted mean of it (for a straight car both are its velocity).
 
 "Observed for 1 s": a cell's age is the number of consecutive frames it has been observed.
 """
@@ -42,8 +45,8 @@ class FrameCheck(NamedTuple):
     moving_dynamic_share: np.ndarray  # of those, D > S
     speed: np.ndarray  # speed of the D-weighted mean velocity of the (first) moving vehicle
     true_speed: np.ndarray
-    mean_velocity_error: np.ndarray  # |mean estimated velocity - truth|, m/s
-    cell_velocity_error: np.ndarray  # D-weighted mean over cells of |cell velocity - truth|
+    mean_velocity_error: np.ndarray  # |mean estimated velocity - its truth (the D-weighted body velocities)|, m/s
+    cell_velocity_error: np.ndarray  # D-weighted mean over cells of |cell velocity - the body's velocity there|
     velocity_spread: np.ndarray  # D-weighted mean of the per-cell sqrt(var_x + var_y)
 
 
@@ -91,10 +94,11 @@ def check_scene(params: FilterParams, scene: synthetic.CheckScene, *, lidar: Lid
         mean, cov = (np.asarray(a) for a in _velocity(state, params))
         weight = dynamic[car]
         if weight.sum() > 1e-6:
+            cell_truth = body_velocities(params.grid, seq.boxes[t][moving_ids[0]], truth, _yaw_rate(scene.world, moving_ids[0]))[car]
             estimate = (mean[car] * weight[:, None]).sum(0) / weight.sum()
             rows["speed"].append(float(np.hypot(*estimate)))
-            rows["mean_velocity_error"].append(float(np.hypot(*(estimate - truth))))
-            per_cell = np.hypot(*(mean[car] - truth).T)
+            rows["mean_velocity_error"].append(float(np.hypot(*(estimate - (cell_truth * weight[:, None]).sum(0) / weight.sum()))))
+            per_cell = np.hypot(*(mean[car] - cell_truth).T)
             rows["cell_velocity_error"].append(float((per_cell * weight).sum() / weight.sum()))
             spread = np.sqrt(np.maximum(cov[car][:, 0] + cov[car][:, 2], 0.0))
             rows["velocity_spread"].append(float((spread * weight).sum() / weight.sum()))
@@ -102,6 +106,18 @@ def check_scene(params: FilterParams, scene: synthetic.CheckScene, *, lidar: Lid
             for name in ("speed", "mean_velocity_error", "cell_velocity_error", "velocity_spread"):
                 rows[name].append(np.nan)
     return FrameCheck(**{name: np.asarray(values, np.float64) for name, values in rows.items()})
+
+
+def body_velocities(grid, box, velocity, yaw_rate: float) -> np.ndarray:
+    """``(H, W, 2)`` the velocity of a rigid body at every cell centre: ``velocity`` ``(2,)`` of
+    its centre (``box[:2]``) plus ``yaw_rate x (p - centre)``."""
+    x, y = grid.cell_centers(np)
+    rx, ry = np.broadcast_arrays(x - box[0], y - box[1])
+    return np.stack([velocity[0] - yaw_rate * ry, velocity[1] + yaw_rate * rx], -1)
+
+
+def _yaw_rate(world: synthetic.BoxWorld, index: int) -> float:
+    return 0.0 if world.yaw_rates is None else float(world.yaw_rates[index])
 
 
 def _share(flags) -> float:

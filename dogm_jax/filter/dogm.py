@@ -70,6 +70,17 @@ meets the normal speeds of the edges around them (each cell's mass kept), where 
 agree with the particles' own mean well enough (a gate: a fast front crossing a 1 m block within
 one scan leaves only a side face's flicker to fit).
 
+Face heading (`face_orientation`, `face_heading_likelihood`, on by default): the occupancy confirms
+every heading that keeps a particle on a car's body too, and nothing in a cell tells a car's
+current heading from the one it had a second ago, so in a turn the particles lagged it (1.8 m/s
+of error at 7 m/s and 0.35 rad/s). The measured faces do: a car's sides and ends are parallel
+and perpendicular to its motion. Per block, the occupancy gradients' orientation modulo 90
+degrees (the mean of ``exp(4 i phi)`` over the gradients of the block's neighbourhood, weighted
+by ``|grad|^4``: a side and an end, or a face seen from either side, add up instead of cancelling)
+and its coherence ``c`` in [0, 1] are a heading measurement; persistent particles faster than
+1 m/s are reweighted by the von Mises likelihood ``exp(kappa c (cos 4 (theta - psi) - 1))`` of
+their heading ``theta`` (``kappa = face_heading_concentration``), each cell's mass kept.
+
 Where the choices come from: the four states, static mass without particles and birth out of
 unknown space follow CMCDOT (Rummelhard et al. 2015); the persistent/newborn split with p_B, the
 Dempster-Shafer combination and the multiplicative particle reweighting follow Nuss et al. (2018),
@@ -81,7 +92,12 @@ neighbourhood are this implementation's own; so is the edge velocity, which borr
 time-surface flow of event cameras (Benosman et al. 2014, local plane fits of event times) and
 gives the births, and through the edge likelihood the persistent particles, the kind of velocity
 information that a radar's Doppler gives the particle DOGM of Nuss et al. (2018) with such a
-sensor; the likelihood's gate is the validation gate of target tracking.
+sensor; the likelihood's gate is the validation gate of target tracking. The face heading is the
+heading that object-level lidar trackers take from an L-shape or box fit of a car's returns
+(e.g. Zhang et al. 2017, "Efficient L-shape fitting for vehicle detection using laser scanners"),
+measured per block without segmenting objects, as the four-fold orientation field of image
+analysis (the ``exp(4 i phi)`` average of structure-tensor methods); none of the three filters
+above uses the shape of the occupancy for the particles' velocities.
 
 Everything is static-shaped: `jit`, `vmap` (batches of sequences) and `lax.scan` (time, in `run`)
 apply without retracing. Randomness is explicit: `draw_step_noise` draws every random number a
@@ -200,6 +216,12 @@ def uses_edge_likelihood(params: FilterParams) -> bool:
     """Whether the step tests the persistent particles against the edge constraints (static:
     the edge velocity on and ``edge_likelihood_std > 0``; see `edge_likelihood`)."""
     return params.edge_velocity and params.edge_likelihood_std > 0
+
+
+def uses_face_heading(params: FilterParams) -> bool:
+    """Whether the step reweights particles by the faces' heading (static:
+    ``face_heading_concentration > 0``; see `face_heading_likelihood`)."""
+    return params.face_heading_concentration > 0
 
 
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
@@ -692,9 +714,9 @@ def _edge_residual(moments, vx, vy):
     return jnp.maximum(residual, 0.0)  # a mean of squares: negative only by float32 rounding
 
 
-def edge_likelihood(particles: Particles, cell, block, cell_mass, constraints: EdgeConstraints, edge_valid, near_velocity, near_mass,
-                    params: FilterParams) -> Particles:
-    """Reweight particles by how well their velocity meets the edge constraints around them.
+def edge_likelihood(particles: Particles, block, constraints: EdgeConstraints, edge_valid, near_velocity, near_mass,
+                    params: FilterParams):
+    """``(N,)``: how well each particle's velocity meets the edge constraints around it.
 
     The occupancy alone cannot tell the particles inside a car's body apart by velocity (every
     speed that keeps a particle on the body is confirmed alike), so the slow ones of the first
@@ -717,18 +739,15 @@ def edge_likelihood(particles: Particles, cell, block, cell_mass, constraints: E
     ``edge_likelihood_gate`` squared, or where there is too little dynamic mass to say
     (``near_mass`` at most ``informed_birth_min_mass``: a new object).
 
-    The weights of each cell are renormalised to the cell's mass: the grids are unchanged, only
-    the velocity distribution inside each cell moves.
+    The step multiplies the weights by it and renormalises each cell's weights to the cell's mass
+    (`_reweight_in_cells`): the grids are unchanged, only the velocity distribution inside each
+    cell moves.
 
     Args:
-      particles: `Particles` ``(N,)``; cell, block: ``(N,)`` int32 their flat cells and blocks; cell_mass:
-        ``(H, W)`` what their weights sum to in each cell.
+      particles: `Particles` ``(N,)``; block: ``(N,)`` int32 their blocks.
       constraints: `edge_constraints`; edge_valid: ``(Hc, Wc)`` bool from `edge_velocity`.
       near_velocity, near_mass: `local_mean_velocity` ``(Hc, Wc, 2)``, ``(Hc, Wc)`` of ``particles``.
-    Returns:
-      the particles with new weights.
     """
-    grid = params.grid
     gate = _edge_residual(constraints.moments, near_velocity[..., 0], near_velocity[..., 1]) < params.edge_likelihood_gate**2
     used = edge_valid & (gate | (near_mass <= params.informed_birth_min_mass))
     # One gather of the block's constraints and flag per particle, from a materialised table:
@@ -737,12 +756,7 @@ def edge_likelihood(particles: Particles, cell, block, cell_mass, constraints: E
     per_block = fusion.materialise(jnp.concatenate([constraints.moments, used[..., None].astype(jnp.float32)], -1).reshape(-1, 6))
     m = per_block[block]
     residual = _edge_residual(m[:, :5], particles.vx, particles.vy)
-    likelihood = jnp.where(m[:, 5] > 0, params.edge_likelihood_floor + jnp.exp(-0.5 / params.edge_likelihood_std**2 * residual), 1.0)
-    tested = fusion.materialise(particles.weight * likelihood)  # two consumers: computed once
-    # The cell masses are the persistent dynamic masses (what the weights sum to per cell): one
-    # segment sum instead of two (each scatter over the N particles costs ~5 ms at 2^18 here).
-    to_cell_mass = cell_mass.reshape(-1) / jnp.maximum(jax.ops.segment_sum(tested, cell, grid.num_cells), _TINY)
-    return particles._replace(weight=tested * fusion.materialise(to_cell_mass)[cell])
+    return jnp.where(m[:, 5] > 0, params.edge_likelihood_floor + jnp.exp(-0.5 / params.edge_likelihood_std**2 * residual), 1.0)
 
 
 def birth(dynamic_birth, noise: StepNoise, params: FilterParams, near_velocity=None, near_mass=None,
@@ -826,6 +840,81 @@ def check_scan(where: str, points, mask, sensor_pose):
     check_shape(where, "sensor_pose", sensor_pose, (4, 4), "a 4x4 sensor -> grid transform")
 
 
+# Particles slower than this have no heading to test: the face heading leaves them alone.
+_FACE_HEADING_MIN_SPEED_MPS = 1.0
+
+
+def face_orientation(occupied, params: FilterParams):
+    """``(Hc, Wc, 2)``: the orientation of the measured faces around each block, modulo 90 degrees.
+
+    The occupancy gradient ``g`` (Sobel, in the grid frame: x ahead, y left) of each cell of the
+    block's 3 x 3 neighbourhood (`motion_blocks`) enters as ``(g_x + i g_y)^4 = |g|^4 exp(4 i
+    phi)``: rotating a face by 90 degrees, or looking at it from the other side, leaves that
+    unchanged, so a car's side and its end add up. Returned: the sum divided by the sum of
+    ``|g|^4``, as (real, imaginary): its argument is ``4 psi`` (``psi`` the faces' direction
+    modulo 90 degrees) and its length the coherence in [0, 1] (1: every face in the neighbourhood
+    along ``psi`` or across it; near 0: no faces, or faces at every angle).
+
+    Args:
+      occupied: ``(H, W)`` the scan's occupied mass (`Evidence.occupied`).
+    """
+    padded = jnp.pad(occupied, 1)
+    # Differences along the array's columns and rows; rows run along -x and columns along -y
+    # (`GridSpec`), so the grid frame's gradient is (-d/drow, -d/dcol).
+    d_col = 2 * (padded[1:-1, 2:] - padded[1:-1, :-2]) + (padded[:-2, 2:] - padded[:-2, :-2]) + (padded[2:, 2:] - padded[2:, :-2])
+    d_row = 2 * (padded[2:, 1:-1] - padded[:-2, 1:-1]) + (padded[2:, :-2] - padded[:-2, :-2]) + (padded[2:, 2:] - padded[:-2, 2:])
+    gx, gy = -d_row, -d_col
+    gx2, gy2 = gx * gx, gy * gy
+    harmonic = jnp.stack([gx2 * gx2 - 6 * gx2 * gy2 + gy2 * gy2, 4 * gx * gy * (gx2 - gy2), (gx2 + gy2) ** 2], -1)
+    sums = _neighbourhood(_block_sum(harmonic, params), jax.lax.add, 0.0)
+    return sums[..., :2] / jnp.maximum(sums[..., 2:], _TINY)
+
+
+def _block_sum(values, params: FilterParams):
+    """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block."""
+    b, hc, wc = motion_blocks(params)
+    rows, cols = params.grid.shape
+    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols), (0, 0)))
+    return padded.reshape(hc, b, wc, b, values.shape[-1]).sum(axis=(1, 3))
+
+
+def face_heading_likelihood(particles: Particles, block, orientation, params: FilterParams):
+    """``(N,)``: the von Mises likelihood of each particle's heading under its block's faces.
+
+    ``exp(kappa c (cos 4 (theta - psi) - 1))`` with ``theta`` the particle's heading, ``c`` and
+    ``psi`` the coherence and direction of `face_orientation` and ``kappa =
+    face_heading_concentration``: 1 for a heading along or across the faces, ``exp(-2 kappa c)``
+    at 45 degrees off. Particles slower than 1 m/s (no heading to speak of) get 1.
+
+    Args:
+      particles: `Particles` ``(N,)``; block: ``(N,)`` int32 their blocks; orientation:
+        `face_orientation` ``(Hc, Wc, 2)``.
+    """
+    # One gather per particle from a materialised table (fused, the Sobel pass and the block
+    # sums would be recomputed per particle: `fusion`).
+    face = fusion.materialise(orientation.reshape(-1, 2))[block]
+    speed2 = particles.vx * particles.vx + particles.vy * particles.vy
+    inverse = 1.0 / jnp.maximum(speed2, _TINY)
+    ux2, uy2, uxy = particles.vx * particles.vx * inverse, particles.vy * particles.vy * inverse, particles.vx * particles.vy * inverse
+    # cos 4 theta, sin 4 theta of the unit heading, without trigonometry.
+    cos4, sin4 = ux2 * ux2 - 6 * ux2 * uy2 + uy2 * uy2, 4 * uxy * (ux2 - uy2)
+    coherence = jnp.sqrt(face[:, 0] * face[:, 0] + face[:, 1] * face[:, 1])
+    agreement = cos4 * face[:, 0] + sin4 * face[:, 1]  # c cos 4 (theta - psi)
+    fast = speed2 > _FACE_HEADING_MIN_SPEED_MPS**2
+    return jnp.where(fast, jnp.exp(params.face_heading_concentration * (agreement - coherence)), 1.0)
+
+
+def _reweight_in_cells(particles: Particles, likelihood, cell, cell_mass, params: FilterParams) -> Particles:
+    """The particles' weights times ``likelihood`` ``(N,)``, renormalised so that each cell's
+    weights still sum to ``cell_mass`` ``(H, W)``: the grids are unchanged, only the velocity
+    distribution inside each cell moves."""
+    tested = fusion.materialise(particles.weight * likelihood)  # two consumers: computed once
+    # The cell masses are the persistent dynamic masses (what the weights sum to per cell): one
+    # segment sum instead of two (each scatter over the N particles costs ~5 ms at 2^18 here).
+    to_cell_mass = cell_mass.reshape(-1) / jnp.maximum(jax.ops.segment_sum(tested, cell, params.grid.num_cells), _TINY)
+    return particles._replace(weight=tested * fusion.materialise(to_cell_mass)[cell])
+
+
 def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: FilterParams, noise: StepNoise):
     """One filter step with given random numbers. Deterministic; see `step`."""
     check_scan("filter.step", points, mask, sensor_pose)
@@ -850,8 +939,15 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     # cost ~0.6 ms per pass over 2^18 particles on a 2-core CPU, and XLA repeated them per consumer.
     block = jnp.asarray(_cell_block_table(params))[pred.cell]
     near_velocity, near_mass = local_mean_velocity(persistent, block, params)
+    # The velocity measurements of the persistent particles: one likelihood, one renormalisation.
+    likelihood = None
     if uses_edge_likelihood(params):
-        persistent = edge_likelihood(persistent, pred.cell, block, post.dynamic_persistent, constraints, edge_valid, near_velocity, near_mass, params)
+        likelihood = edge_likelihood(persistent, block, constraints, edge_valid, near_velocity, near_mass, params)
+    if uses_face_heading(params):
+        face = face_heading_likelihood(persistent, block, face_orientation(evidence.occupied, params), params)
+        likelihood = face if likelihood is None else likelihood * face
+    if likelihood is not None:
+        persistent = _reweight_in_cells(persistent, likelihood, pred.cell, post.dynamic_persistent, params)
     newborn, placed = birth(dynamic_birth, noise, params, near_velocity, near_mass, v_edge, edge_valid)
     placed_birth = jnp.where(placed, dynamic_birth, 0.0)
     unplaced_birth = dynamic_birth - placed_birth

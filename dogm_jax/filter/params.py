@@ -2,8 +2,8 @@
 
 `FilterParams` is a pytree: the float parameters are leaves (changing them does not recompile a
 jitted step) and the ones that decide what is compiled (grid, particle counts, azimuth bins, the
-no-return policy, the motion radius, the edge velocity, the turn-rate noise and the edge
-likelihood's std, whose zero switches it off) are static
+no-return policy, the motion radius, the edge velocity, the turn-rate noise, the edge
+likelihood's std and the face heading's concentration, whose zeros switch them off) are static
 metadata. Pass it to `vmap` with ``in_axes=None``.
 """
 
@@ -18,7 +18,8 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
-                  "reveal_guard", "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std")
+                  "reveal_guard", "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std",
+                  "face_heading_concentration")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +125,13 @@ class FilterParams:
         constraint keeps of its weight, relative to one that meets them all (1 + floor).
       edge_likelihood_gate: a block's constraints apply only where the mean velocity of the
         particles around it has a relative residual below this (> 0), or there are none.
+
+    Face heading (the measured faces' orientation as a heading measurement; see
+    `dogm.face_heading_likelihood`):
+      face_heading_concentration (static): kappa of the von Mises likelihood ``exp(kappa c (cos
+        4 (theta - psi) - 1))`` that reweights the persistent particles by how well their heading
+        lies along or across the faces around their block (>= 0; 0 switches it off: the filter
+        from before it, bit for bit, and what a stored config without the field ran).
     """
 
     grid: GridSpec = dataclasses.field(default_factory=GridSpec.paper)
@@ -170,6 +178,7 @@ class FilterParams:
     edge_likelihood_std: float = 0.15
     edge_likelihood_floor: float = 0.1
     edge_likelihood_gate: float = 0.3
+    face_heading_concentration: float = 6.0
 
     def __post_init__(self):
         # Data fields become tracers inside jit / vmap: they are checked when they hold plain values.
@@ -190,6 +199,7 @@ class FilterParams:
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
             "edge_min_fit": number(0, 1, hi_open=True), "edge_max_residual": non_negative, "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
+            "face_heading_concentration": non_negative,
         }, skip_unless_concrete=tuple(f.name for f in dataclasses.fields(self) if f.name not in _STATIC_FIELDS))
         if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
             if self.min_range_m >= self.max_range_m:
@@ -217,11 +227,11 @@ EDGE_FIELDS = ("edge_velocity", "edge_event_mass", "edge_window_s", "edge_min_ev
 TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
-# the turn rate with straight-moving particles, and those from before the vacancy's arrival gate
-# or the reveal guard without them (see `read_stored_fields` for the edge likelihood, the edge
+# the turn rate with straight-moving particles, and those from before the vacancy's arrival gate,
+# the reveal guard or the face heading without them (see `read_stored_fields` for the edge likelihood, the edge
 # velocity's residual test and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
-                       "reveal_guard": False}
+                       "reveal_guard": False, "face_heading_concentration": 0.0}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -247,7 +257,7 @@ def stored_fields(fields: dict) -> dict:
     without the edge velocity its parameters change nothing and are left out; so is every field
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
-    before it, whose time constant is then left out too; no reveal guard), a zero
+    before it, whose time constant is then left out too; no reveal guard; no face heading), a zero
     ``edge_max_residual`` and, with a zero ``edge_likelihood_std``, the edge likelihood's
     fields, so a dataset or a run of the filter without them has the config (and the digests)
     of one from before they existed.

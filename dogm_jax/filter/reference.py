@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from dogm_jax.filter import sensor
-from dogm_jax.filter.dogm import _NEVER_S, FilterState, Particles, StepNoise, block_index, motion_blocks, uses_edge_likelihood
+from dogm_jax.filter.dogm import _FACE_HEADING_MIN_SPEED_MPS, _NEVER_S, FilterState, Particles, StepNoise, block_index, motion_blocks, uses_edge_likelihood, uses_face_heading
 from dogm_jax.filter.params import FilterParams
 
 f32 = np.float32
@@ -143,6 +143,31 @@ def _edge_residual(m, vx, vy):
     return np.maximum(gxx * vx * vx + gyy * vy * vy + 2 * gxy * vx * vy - 2 * (gx * vx + gy * vy) + 1, 0)
 
 
+def face_orientation(occupied, params: FilterParams):
+    """``(Hc, Wc, 2)`` the faces' orientation modulo 90 degrees around each block (see `dogm.face_orientation`)."""
+    padded = np.pad(np.asarray(occupied, f32), 1)
+    d_col = 2 * (padded[1:-1, 2:] - padded[1:-1, :-2]) + (padded[:-2, 2:] - padded[:-2, :-2]) + (padded[2:, 2:] - padded[2:, :-2])
+    d_row = 2 * (padded[2:, 1:-1] - padded[:-2, 1:-1]) + (padded[2:, :-2] - padded[:-2, :-2]) + (padded[2:, 2:] - padded[:-2, 2:])
+    gx, gy = -d_row, -d_col  # rows run along -x, columns along -y
+    gx2, gy2 = gx * gx, gy * gy
+    harmonic = np.stack([gx2 * gx2 - 6 * gx2 * gy2 + gy2 * gy2, 4 * gx * gy * (gx2 - gy2), (gx2 + gy2) ** 2], -1)
+    sums = _window(_block_sum(harmonic, params), 1, np.sum)
+    return (sums[..., :2] / np.maximum(sums[..., 2:], f32(1e-12))).astype(f32)
+
+
+def face_heading_likelihood(vx, vy, face, params: FilterParams):
+    """``(N,)`` the von Mises likelihood of the headings ``(vx, vy)`` under ``face`` ``(N, 2)``
+    (see `dogm.face_heading_likelihood`)."""
+    speed2 = vx * vx + vy * vy
+    inverse = 1 / np.maximum(speed2, f32(1e-12))
+    ux2, uy2, uxy = vx * vx * inverse, vy * vy * inverse, vx * vy * inverse
+    cos4, sin4 = ux2 * ux2 - 6 * ux2 * uy2 + uy2 * uy2, 4 * uxy * (ux2 - uy2)
+    coherence = np.sqrt(face[:, 0] ** 2 + face[:, 1] ** 2)
+    agreement = cos4 * face[:, 0] + sin4 * face[:, 1]
+    fast = speed2 > f32(_FACE_HEADING_MIN_SPEED_MPS) ** 2
+    return np.where(fast, np.exp(f32(params.face_heading_concentration) * (agreement - coherence)), f32(1)).astype(f32)
+
+
 def systematic_indices(weights, num_samples, u0):
     """Item j is copied ``count_j`` times, ``count_j = #{k : (k + u0) / n in [c_{j-1}, c_j)}``."""
     cumulative = np.cumsum(np.asarray(weights, f32), dtype=f32)
@@ -252,6 +277,7 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     near_mass = sums[..., 0]
     near_velocity = sums[..., 1:] / np.maximum(near_mass, f32(1e-12))[..., None]
 
+    likelihood = None
     if uses_edge_likelihood(params):
         # --- edge likelihood: the persistent particles tested against the edges' normal speeds ---
         gate = _edge_residual(edge_moments, near_velocity[..., 0], near_velocity[..., 1]) < f32(params.edge_likelihood_gate) ** 2
@@ -259,6 +285,12 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
         pvx, pvy = np.where(alive, vx, 0), np.where(alive, vy, 0)
         q = _edge_residual(edge_moments.reshape(-1, 5)[block], pvx, pvy)
         likelihood = np.where(used, f32(params.edge_likelihood_floor) + np.exp(-q / (2 * f32(params.edge_likelihood_std) ** 2)), 1)
+    if uses_face_heading(params):
+        # --- face heading: the persistent particles' headings tested against the faces' orientation ---
+        face = face_orientation(m_occ, params).reshape(-1, 2)[block]
+        face_likelihood = face_heading_likelihood(np.where(alive, vx, 0), np.where(alive, vy, 0), face, params)
+        likelihood = face_likelihood if likelihood is None else likelihood * face_likelihood
+    if likelihood is not None:
         cell_mass = np.bincount(cell, weights=persistent_weight, minlength=num_cells)
         cell_tested = np.bincount(cell, weights=persistent_weight * likelihood, minlength=num_cells)
         persistent_weight = (persistent_weight * likelihood * (cell_mass / np.maximum(cell_tested, 1e-12))[cell]).astype(f32)
