@@ -1,7 +1,7 @@
 """How the DOGM filter separates static from dynamic and estimates velocities, over seeds.
 
     python -m experiments.filter_check [--seeds 0 1 2] [--grids small paper] [--out out/filter_check]
-                                       [--turn-rate-noise 0.5]
+                                       [--turn-rate-noise 0.5] [--face-heading 0]
 
 Runs `dogm_jax.eval.filter_check.check_scene` on the check scenes of `dogm_jax.sim.synthetic`
 (the ego driving toward a wall past a parked car, a pole and an occluder at 5 and 10 m/s; a car
@@ -14,7 +14,9 @@ speed error after 2 s and the velocity spread; mean over the seeds with [min, ma
 Grids: ``small`` = 50 x 30 m at 0.2 m with 2^16 particles (the tests' check grid); ``paper`` =
 the paper's 60 x 60 m at 0.1 m with 2^18 particles. The lidar: 32 rings x 1084 azimuths, 60 m.
 ``--turn-rate-noise``: `FilterParams.turn_rate_noise_rad_per_sqrt_s` (0, the default: particles
-move straight; above 0: coordinated-turn particles).
+move straight; above 0: coordinated-turn particles). ``--face-heading``:
+`FilterParams.face_heading_concentration` (the default 6; 0: the filter without the face heading,
+which the turn-rate option is meant to be used with).
 """
 
 from __future__ import annotations
@@ -74,14 +76,18 @@ def main(argv=None):
     p.add_argument("--grids", nargs="+", default=["small", "paper"], choices=sorted(GRIDS))
     p.add_argument("--out", default="out/filter_check")
     p.add_argument("--turn-rate-noise", type=float, default=0.0, help="FilterParams.turn_rate_noise_rad_per_sqrt_s (default 0)")
+    p.add_argument("--face-heading", type=float, default=FilterParams().face_heading_concentration,
+                   help="FilterParams.face_heading_concentration (default %(default)s; 0: off)")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for grid_name in args.grids:
-        params = GRIDS[grid_name].replace(turn_rate_noise_rad_per_sqrt_s=args.turn_rate_noise)
+        params = GRIDS[grid_name].replace(turn_rate_noise_rad_per_sqrt_s=args.turn_rate_noise,
+                                          face_heading_concentration=args.face_heading)
         g = params.grid
         print(f"\n### {grid_name}: {g.rows} x {g.cols} cells at {g.resolution_m} m, {params.num_particles} particles; "
-              f"turn-rate noise {args.turn_rate_noise} rad/s/sqrt(s); seeds {args.seeds}; mean [min, max]\n", flush=True)
+              f"turn-rate noise {args.turn_rate_noise} rad/s/sqrt(s); face heading {args.face_heading}; seeds {args.seeds}; "
+              f"mean [min, max]\n", flush=True)
         all_results = {name: [check_scene(params, make(), lidar=LIDAR, seed=s) for s in args.seeds] for name, make in SCENES.items()}
         columns = list(summarise(next(iter(all_results.values()))).keys())
         print("| scene | " + " | ".join(columns) + " |")

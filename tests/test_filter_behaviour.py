@@ -359,6 +359,7 @@ def test_face_heading_likelihood_keeps_headings_along_or_across_the_faces():
     np.testing.assert_allclose(twin, likelihood, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_the_face_heading_moves_velocities_inside_cells_and_tracks_a_turning_car(check_params):
     """One step with and without the face heading from the same state and random numbers: the
     grids and event ages are equal (it only reweights particles inside their cells). Over seeds

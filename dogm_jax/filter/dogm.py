@@ -394,6 +394,14 @@ def _block_max(values, params: FilterParams):
     return padded.reshape(hc, b, wc, b).max(axis=(1, 3))
 
 
+def _block_sum(values, params: FilterParams):
+    """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block."""
+    b, hc, wc = motion_blocks(params)
+    rows, cols = params.grid.shape
+    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols), (0, 0)))
+    return padded.reshape(hc, b, wc, b, values.shape[-1]).sum(axis=(1, 3))
+
+
 def _neighbourhood(blocks, reduce, init):
     """``(Hc, Wc[, C])`` -> the same reduced over each block's 3 x 3 neighbourhood (inside the grid)."""
     window = (3, 3) + (1,) * (blocks.ndim - 2)
@@ -868,14 +876,6 @@ def face_orientation(occupied, params: FilterParams):
     harmonic = jnp.stack([gx2 * gx2 - 6 * gx2 * gy2 + gy2 * gy2, 4 * gx * gy * (gx2 - gy2), (gx2 + gy2) ** 2], -1)
     sums = _neighbourhood(_block_sum(harmonic, params), jax.lax.add, 0.0)
     return sums[..., :2] / jnp.maximum(sums[..., 2:], _TINY)
-
-
-def _block_sum(values, params: FilterParams):
-    """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block."""
-    b, hc, wc = motion_blocks(params)
-    rows, cols = params.grid.shape
-    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols), (0, 0)))
-    return padded.reshape(hc, b, wc, b, values.shape[-1]).sum(axis=(1, 3))
 
 
 def face_heading_likelihood(particles: Particles, block, orientation, params: FilterParams):
