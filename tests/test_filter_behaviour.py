@@ -236,10 +236,13 @@ def test_the_vacancy_arrival_gate_keeps_a_sliding_side_face_dynamic(check_params
     cells dynamic-dominant after 1 s, seeds 0-5: 1.00 / 0.99 with it, 0.75 / 0.77 without (jax
     0.10.2 / 0.12.1; 0.85 / 0.86 with the gate's first version, 1 s and beta from the motion
     evidence alone). Static objects never fill out of free space: the static tests above run
-    with it."""
+    with it. Measured without the face heading, the filter the gate was made in: with it (the
+    default) its particles keep the face's mass moving with the face, and the share is 0.97
+    without the gate, 1.00 with it."""
     scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
-    off_params = check_params.replace(vacancy_arrival_gate=0.0)
-    on, off = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (check_params, off_params))
+    on_params = check_params.replace(face_heading_concentration=0.0)
+    off_params = on_params.replace(vacancy_arrival_gate=0.0)
+    on, off = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (on_params, off_params))
     share_on, share_off = (np.mean([r.moving_dynamic_share[10] for r in rs]) for rs in (on, off))
     print(f"crossing 7 m/s, static ego (seeds {SEEDS}): dynamic-dominant after 1 s {share_on:.2f} with the gate, "
           f"{share_off:.2f} without")
@@ -251,15 +254,19 @@ def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(
     """One step from the same state and random numbers, with and without the edge likelihood
     (`dogm.edge_likelihood`): the grids and the event ages are the same (only the velocity
     distribution inside each cell moves), and the particles on a crossing car are closer to its
-    velocity with it. Two seconds on, the car's speed error is far smaller with it."""
+    velocity with it. Two seconds on, the car's speed error is far smaller with it. Measured
+    without the face heading, the filter the likelihood was made in: with it (the default) the
+    face heading already sorts the particles of this axis-aligned car (the one-step errors are
+    equal to 1e-4 m/s; over six seeds the README's figures)."""
     from dogm_jax.filter import draw_step_noise, step_with_noise
     scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
     seq = synthetic.simulate(scene.world, 21, 0.1, jax.random.key(0), CHECK_LIDAR, ego_velocity=scene.ego_velocity)
-    off_params = check_params.replace(edge_likelihood_std=0.0)
+    on_params = check_params.replace(face_heading_concentration=0.0)
+    off_params = on_params.replace(edge_likelihood_std=0.0)
     state, _ = run(init(off_params), seq.points[:15], seq.mask[:15], seq.sensor_poses[:15], seq.dts[:15], off_params, jax.random.key(1))
     args = (seq.points[15], seq.mask[15], seq.sensor_poses[15], seq.dts[15])
-    noise = draw_step_noise(jax.random.key(2), check_params)
-    on, _ = jax.jit(step_with_noise)(state, *args, check_params, noise)
+    noise = draw_step_noise(jax.random.key(2), on_params)
+    on, _ = jax.jit(step_with_noise)(state, *args, on_params, noise)
     off, _ = jax.jit(step_with_noise)(state, *args, off_params, noise)
     for name in ("free", "static", "dynamic", "unknown", "edge_age"):
         assert np.array_equal(np.asarray(getattr(on, name)), np.asarray(getattr(off, name))), name
@@ -279,7 +286,7 @@ def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(
     assert min(n_on, n_off) > 100
     assert error_on < error_off
     with_it, without = (np.mean([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed).mean_velocity_error[20] for seed in SEEDS])
-                        for p in (check_params, off_params))
+                        for p in (on_params, off_params))
     print(f"speed error after 2 s (seeds {SEEDS}): {with_it:.2f} m/s with it, {without:.2f} without")
     assert with_it < 0.75 * without
 
