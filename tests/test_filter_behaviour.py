@@ -249,6 +249,23 @@ def test_the_vacancy_arrival_gate_keeps_a_sliding_side_face_dynamic(check_params
     assert share_on >= share_off + 0.15
 
 
+def _one_step_with_and_without(scene, on_params, off_params, num_frames=16):
+    """From the state after 15 frames of ``scene`` (simulated for ``num_frames``: the lidar noise of
+    each frame depends on it) filtered with ``off_params``, one step with each
+    params on the same random numbers; asserts that the grids and event ages are equal (a
+    likelihood only moves the velocity distribution inside each cell). Returns ``(seq, on, off)``."""
+    from dogm_jax.filter import draw_step_noise, step_with_noise
+    seq = synthetic.simulate(scene.world, num_frames, 0.1, jax.random.key(0), CHECK_LIDAR, ego_velocity=scene.ego_velocity)
+    state, _ = run(init(off_params), seq.points[:15], seq.mask[:15], seq.sensor_poses[:15], seq.dts[:15], off_params, jax.random.key(1))
+    args = (seq.points[15], seq.mask[15], seq.sensor_poses[15], seq.dts[15])
+    noise = draw_step_noise(jax.random.key(2), on_params)
+    on, _ = jax.jit(step_with_noise)(state, *args, on_params, noise)
+    off, _ = jax.jit(step_with_noise)(state, *args, off_params, noise)
+    for name in ("free", "static", "dynamic", "unknown", "edge_age"):
+        assert np.array_equal(np.asarray(getattr(on, name)), np.asarray(getattr(off, name))), name
+    return seq, on, off
+
+
 @pytest.mark.slow
 def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(check_params):
     """One step from the same state and random numbers, with and without the edge likelihood
@@ -258,18 +275,10 @@ def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(
     without the face heading, the filter the likelihood was made in: with it (the default) the
     face heading already sorts the particles of this axis-aligned car (the one-step errors are
     equal to 1e-4 m/s; over six seeds the README's figures)."""
-    from dogm_jax.filter import draw_step_noise, step_with_noise
     scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
-    seq = synthetic.simulate(scene.world, 21, 0.1, jax.random.key(0), CHECK_LIDAR, ego_velocity=scene.ego_velocity)
     on_params = check_params.replace(face_heading_concentration=0.0)
     off_params = on_params.replace(edge_likelihood_std=0.0)
-    state, _ = run(init(off_params), seq.points[:15], seq.mask[:15], seq.sensor_poses[:15], seq.dts[:15], off_params, jax.random.key(1))
-    args = (seq.points[15], seq.mask[15], seq.sensor_poses[15], seq.dts[15])
-    noise = draw_step_noise(jax.random.key(2), on_params)
-    on, _ = jax.jit(step_with_noise)(state, *args, on_params, noise)
-    off, _ = jax.jit(step_with_noise)(state, *args, off_params, noise)
-    for name in ("free", "static", "dynamic", "unknown", "edge_age"):
-        assert np.array_equal(np.asarray(getattr(on, name)), np.asarray(getattr(off, name))), name
+    seq, on, off = _one_step_with_and_without(scene, on_params, off_params, num_frames=21)
     box = seq.boxes[15][scene.moving_ids[0]]
     truth = np.asarray(synthetic.velocities_at(scene.world, 1.5))[scene.moving_ids[0], :2]
 
@@ -371,19 +380,11 @@ def test_the_face_heading_moves_velocities_inside_cells_and_tracks_a_turning_car
     """One step with and without the face heading from the same state and random numbers: the
     grids and event ages are equal (it only reweights particles inside their cells). Over seeds
     0-5 the turning car's error after 2 s is far below the straight particles' lag without it
-    (1.78 m/s: the occupancy confirms every heading that keeps a particle on the car's body,
+    (1.54 m/s against the body's velocity: the occupancy confirms every heading that keeps a particle on the car's body,
     and nothing else measured the heading)."""
-    from dogm_jax.filter import draw_step_noise, step_with_noise
     scene = synthetic.vehicle_scene("turning", 7.0, 0.0)
     off_params = check_params.replace(face_heading_concentration=0.0)
-    seq = synthetic.simulate(scene.world, 16, 0.1, jax.random.key(0), CHECK_LIDAR, ego_velocity=scene.ego_velocity)
-    state, _ = run(init(off_params), seq.points[:15], seq.mask[:15], seq.sensor_poses[:15], seq.dts[:15], off_params, jax.random.key(1))
-    args = (seq.points[15], seq.mask[15], seq.sensor_poses[15], seq.dts[15])
-    noise = draw_step_noise(jax.random.key(2), check_params)
-    on, _ = jax.jit(step_with_noise)(state, *args, check_params, noise)
-    off, _ = jax.jit(step_with_noise)(state, *args, off_params, noise)
-    for name in ("free", "static", "dynamic", "unknown", "edge_age"):
-        assert np.array_equal(np.asarray(getattr(on, name)), np.asarray(getattr(off, name))), name
+    _, on, off = _one_step_with_and_without(scene, check_params, off_params)
     assert not np.array_equal(np.asarray(on.particles.vx), np.asarray(off.particles.vx))
     with_it, without = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (check_params, off_params))
     error, error_off = (np.mean([r.mean_velocity_error[20] for r in rs]) for rs in (with_it, without))

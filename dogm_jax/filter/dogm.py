@@ -386,20 +386,22 @@ def _cell_block_table(params: FilterParams) -> np.ndarray:
     return np.asarray(block_index(np.arange(params.grid.num_cells), params), np.int32)
 
 
-def _block_max(values, params: FilterParams):
-    """``(H, W)`` non-negative -> ``(Hc, Wc)`` maximum over each block."""
+def _blocks(values, params: FilterParams):
+    """``(H, W, ...)`` -> ``(Hc, b, Wc, b, ...)``: each block's cells (zero-padded at the far edges)."""
     b, hc, wc = motion_blocks(params)
     rows, cols = params.grid.shape
-    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols)))
-    return padded.reshape(hc, b, wc, b).max(axis=(1, 3))
+    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols)) + ((0, 0),) * (values.ndim - 2))
+    return padded.reshape((hc, b, wc, b) + values.shape[2:])
+
+
+def _block_max(values, params: FilterParams):
+    """``(H, W)`` non-negative -> ``(Hc, Wc)`` maximum over each block."""
+    return _blocks(values, params).max(axis=(1, 3))
 
 
 def _block_sum(values, params: FilterParams):
     """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block."""
-    b, hc, wc = motion_blocks(params)
-    rows, cols = params.grid.shape
-    padded = jnp.pad(values, ((0, hc * b - rows), (0, wc * b - cols), (0, 0)))
-    return padded.reshape(hc, b, wc, b, values.shape[-1]).sum(axis=(1, 3))
+    return _blocks(values, params).sum(axis=(1, 3))
 
 
 def _neighbourhood(blocks, reduce, init):
