@@ -7,8 +7,9 @@ Runs `dogm_jax.eval.filter_check.check_scene` on the check scenes of `dogm_jax.s
 (the ego driving toward a wall past a parked car, a pole and an occluder at 5 and 10 m/s; a car
 crossing, receding, oncoming and turning) and prints one Markdown table per grid: per scene the
 worst-frame share of static-object cells with D > 0.5, the parked-car cells observed for 1 s that
-are static-dominant, the moving car's dynamic-dominant share after 1 s, its mean and per-cell
-speed error after 2 s and the velocity spread; mean over the seeds with [min, max]. Writes
+are static-dominant, the moving car's dynamic-dominant share after 1 s of observation, its mean
+and per-cell speed error and the velocity spread after 2 s of observation (`observed_for`); mean
+over the seeds with [min, max]. Writes
 ``filter_check_<grid>.png``: the velocity error and the static cells' D > 0.5 share over time.
 
 Grids: ``small`` = 50 x 30 m at 0.2 m with 2^16 particles (the tests' check grid); ``paper`` =
@@ -30,7 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dogm_jax.eval.filter_check import check_scene  # noqa: E402
+from dogm_jax.eval.filter_check import check_scene, observed_for  # noqa: E402
 from dogm_jax.filter import FilterParams  # noqa: E402
 from dogm_jax.grid import GridSpec  # noqa: E402
 from dogm_jax.sim import synthetic  # noqa: E402
@@ -61,10 +62,10 @@ def summarise(results) -> dict[str, tuple[float, float, float]]:
         "static D>0.5 (worst frame)": [np.nanmax(np.where(r.static_cells >= MIN_STATIC_CELLS, r.static_dynamic_share, np.nan), initial=0.0)
                                        for r in results],
         "parked S>=D after 1 s": [np.nanmin(r.parked_static_share_1s) for r in results],
-        "moving D>S at 1 s": [r.moving_dynamic_share[10] for r in results],
-        "speed error at 2 s": [r.mean_velocity_error[20] for r in results],
-        "per-cell error at 2 s": [r.cell_velocity_error[20] for r in results],
-        "spread at 2 s": [r.velocity_spread[20] for r in results],
+        "moving D>S after 1 s observed": [r.moving_dynamic_share[observed_for(r, 1.0)] for r in results],
+        "speed error after 2 s observed": [r.mean_velocity_error[observed_for(r, 2.0)] for r in results],
+        "per-cell error after 2 s observed": [r.cell_velocity_error[observed_for(r, 2.0)] for r in results],
+        "spread after 2 s observed": [r.velocity_spread[observed_for(r, 2.0)] for r in results],
     }
     return {k: (float(np.nanmean(v)), float(np.nanmin(v)), float(np.nanmax(v))) for k, v in rows.items()}
 

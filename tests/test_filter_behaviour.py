@@ -7,7 +7,7 @@ import pytest
 from conftest import box_world
 
 from dogm_jax import geometry
-from dogm_jax.eval.filter_check import check_scene
+from dogm_jax.eval.filter_check import check_scene, observed_for
 from dogm_jax.filter import FilterParams, forecast, init, run, velocity_field
 from dogm_jax.grid import GridSpec
 from dogm_jax.sim import synthetic
@@ -184,26 +184,29 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
     assert worst[True] < 0.01 <= worst[False]
 
 
-# The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s; >= 90 % of the
-# cells dynamic-dominant after 1 s) are asserted where they are met (all but two), the turning
-# car's error and the dynamic-dominant share of the crossing car beside a moving ego near what
-# was measured. The error's truth is the body's velocity at each cell (`filter_check`: a turning
-# car's inner side and rear move otherwise than its centre). Measured with the face heading
-# (seeds 0-5, jax 0.10.2; error / per-cell error after 2 s in m/s, dynamic-dominant share after
-# 1 s): away 0.15 / 0.32, 1.00; toward 0.37 / 0.37, 1.00; turning 0.64 / 0.82, 1.00; crossing
-# beside a moving ego 0.14 / 0.54, 0.89; crossing seen by a static ego 0.13 / 0.31, 1.00; the
-# approach scene's crossing car 0.27 / 0.38, 0.93. Without it (the filter before, the same
-# truth): turning 1.54; against the centre's velocity, as measured before (jax 0.10.2 / 0.12.1):
-# away 0.08 / 0.39 (0.06 / 0.40); toward 0.39 / 0.56; turning 1.78 / 1.89 (1.82 / 1.93); crossing
-# beside a moving ego 0.47 / 0.61, 0.85 (0.51 / 0.62, 0.84); seen by a static ego 0.27 / 0.43;
-# the approach scene 0.78 / 0.96, 0.92 (0.74 / 0.90, 0.92). Earlier versions: the README.
+# The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s of observation;
+# >= 90 % of the cells dynamic-dominant after 1 s of it) are asserted where they are met (all
+# but the turning car's error, asserted near what was measured). "Of observation": from the car's
+# first observed frame (`filter_check.observed_for`): the crossing car beside a moving ego enters
+# at frame 2, the oncoming one at frame 6; the others are seen from the first scan. The error's
+# truth is the body's velocity at each cell (`filter_check`: a turning car's inner side and rear
+# move otherwise than its centre). Measured with the face heading (seeds 0-5, jax 0.10.2; error /
+# per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away 0.15 / 0.32, 1.00;
+# toward 0.44 / 0.45, 1.00; turning 0.64 / 0.82, 1.00; crossing beside a moving ego 0.19 / 0.33,
+# 0.97; crossing seen by a static ego 0.13 / 0.31, 1.00; the approach scene's crossing car 0.27 /
+# 0.38, 0.93. Read from the first scan instead, as before 2026-12-24 (late): toward 0.37 / 0.37;
+# crossing beside a moving ego 0.14 / 0.54, 0.89. Without the face heading (the filter before,
+# the same truth): turning 1.54; against the centre's velocity, as measured before (jax 0.10.2 /
+# 0.12.1): away 0.08 / 0.39 (0.06 / 0.40); toward 0.39 / 0.56; turning 1.78 / 1.89 (1.82 / 1.93);
+# crossing beside a moving ego 0.47 / 0.61, 0.85 (0.51 / 0.62, 0.84); seen by a static ego 0.27 /
+# 0.43; the approach scene 0.78 / 0.96, 0.92 (0.74 / 0.90, 0.92). Earlier versions: the README.
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [
         ("away 12 m/s, ego 5 m/s", synthetic.vehicle_scene("away", 12.0, 5.0), 0.9, 0.5, 1.0),
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
         ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 0.85, 1.0),
-        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.85, 0.5, 1.0),
+        ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.9, 0.5, 1.0),
         ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.9, 0.5, 1.0),
         ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.9, 0.5, 1.0),
     ],
@@ -211,15 +214,16 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
 def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s,
                                                                      max_cell_error_2s):
     results = [check_scene(check_params, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
-    dynamic_1s = np.mean([r.moving_dynamic_share[10] for r in results])
-    error_2s = np.mean([r.mean_velocity_error[20] for r in results])
-    cell_error_2s = np.mean([r.cell_velocity_error[20] for r in results])
+    at_1s, at_2s = ([observed_for(r, seconds) for r in results] for seconds in (1.0, 2.0))
+    dynamic_1s = np.mean([r.moving_dynamic_share[t] for r, t in zip(results, at_1s)])
+    error_2s = np.mean([r.mean_velocity_error[t] for r, t in zip(results, at_2s)])
+    cell_error_2s = np.mean([r.cell_velocity_error[t] for r, t in zip(results, at_2s)])
     static_dynamic = max(np.nanmax(r.static_dynamic_share[r.static_cells >= 20], initial=0.0) for r in results)
-    print(f"{name} (seeds {SEEDS}): dynamic-dominant after 1 s {dynamic_1s:.2f}; speed after 1/2/3 s "
-          f"{np.mean([r.speed[[10, 20, 30]] for r in results], 0).round(2)} (truth {results[0].true_speed[20]:.1f}); error after "
-          f"2 s: mean {error_2s:.2f} (per seed {[round(float(r.mean_velocity_error[20]), 2) for r in results]}), per cell "
-          f"{cell_error_2s:.2f} m/s; spread {np.mean([r.velocity_spread[20] for r in results]):.2f} m/s; static-object cells "
-          f"with D > 0.5 {static_dynamic:.3f}")
+    print(f"{name} (seeds {SEEDS}; first observed at frame {observed_for(results[0], 0.0)}): dynamic-dominant after 1 s "
+          f"observed {dynamic_1s:.2f}; error after 2 s observed: mean {error_2s:.2f} (per seed "
+          f"{[round(float(r.mean_velocity_error[t]), 2) for r, t in zip(results, at_2s)]}), per cell {cell_error_2s:.2f} m/s; "
+          f"spread {np.mean([r.velocity_spread[t] for r, t in zip(results, at_2s)]):.2f} m/s; static-object cells with D > 0.5 "
+          f"{static_dynamic:.3f}")
     assert dynamic_1s >= min_dynamic_1s
     assert error_2s < max_error_2s
     assert cell_error_2s < max_cell_error_2s
@@ -350,6 +354,27 @@ def test_the_check_measures_velocities_against_the_body_velocity_at_each_cell():
         rx, ry = x[row, 0] - 10.0, y[0, col] - 2.0
         np.testing.assert_allclose(turning[row, col], [7.0 - 0.35 * ry, 0.35 * rx], rtol=1e-5)
         np.testing.assert_allclose(turning[row, col], expected, atol=0.04)
+
+
+def test_the_check_reads_a_late_car_after_its_own_seconds_of_observation():
+    """`filter_check.observed_for`: 1 s of observation is 10 frames after the car's first observed
+    frame, however late it enters, and an occlusion afterwards does not restart the count. A car
+    never observed, or observed too late for the scene, is an error that says so."""
+    from dogm_jax.eval.filter_check import FrameCheck
+
+    def check(moving_cells):
+        cells = np.asarray(moving_cells, np.float64)
+        return FrameCheck(**{name: np.zeros_like(cells) for name in FrameCheck._fields})._replace(moving_cells=cells)
+
+    late = check([0] * 6 + [3] * 4 + [0] * 3 + [9] * 18)  # enters at frame 6, hidden at frames 10-12
+    assert observed_for(late, 0.0) == 6
+    assert observed_for(late, 1.0) == 16
+    assert observed_for(late, 2.0) == 26
+    assert observed_for(check([5] * 31), 2.0) == 20
+    with pytest.raises(ValueError, match="never observed"):
+        observed_for(check([0] * 31), 1.0)
+    with pytest.raises(ValueError, match="past the scene's 31 frames"):
+        observed_for(late, 2.5)
 
 
 def test_face_heading_likelihood_keeps_headings_along_or_across_the_faces():

@@ -15,6 +15,10 @@ Runs the filter over a `synthetic.CheckScene` whose truth is known and measures,
   truth is the same D-weighted mean of it (for a straight car both are its velocity).
 
 "Observed for 1 s": a cell's age is the number of consecutive frames it has been observed.
+The moving vehicle's figures "after 1 s" and "after 2 s" are read at `observed_for`: that long
+after the first frame with any observed cell of it (the issue's "after 2 s of observation"), not
+after the scene's first scan. A car that enters the field of view late would otherwise be judged
+on fewer frames.
 """
 
 from __future__ import annotations
@@ -106,6 +110,26 @@ def check_scene(params: FilterParams, scene: synthetic.CheckScene, *, lidar: Lid
             for name in ("speed", "mean_velocity_error", "cell_velocity_error", "velocity_spread"):
                 rows[name].append(np.nan)
     return FrameCheck(**{name: np.asarray(values, np.float64) for name, values in rows.items()})
+
+
+FRAME_DT_S = 0.1  # `check_scene` simulates its scenes at 10 Hz
+
+
+def observed_for(check: FrameCheck, seconds: float) -> int:
+    """The frame at which the (first) moving vehicle has been observed for ``seconds``: its first
+    frame with observed cells (``moving_cells > 0``) plus ``seconds`` at 10 Hz. A car observed from
+    the first scan on has been observed for 1 s at frame 10. An occlusion afterwards does not
+    restart the count."""
+    seen = np.flatnonzero(check.moving_cells > 0)
+    if seen.size == 0:
+        raise ValueError("observed_for: the scene's moving vehicle is never observed; pass a scene whose car enters "
+                         "the sensor's field of view (CheckScene.moving_ids)")
+    frame = int(seen[0]) + int(round(seconds / FRAME_DT_S))
+    if frame >= len(check.moving_cells):
+        raise ValueError(f"observed_for: the moving vehicle is first observed at frame {seen[0]}, so {seconds} s of "
+                         f"observation need frame {frame}, past the scene's {len(check.moving_cells)} frames; "
+                         "simulate a longer scene (CheckScene.num_frames)")
+    return frame
 
 
 def body_velocities(grid, box, velocity, yaw_rate: float) -> np.ndarray:
