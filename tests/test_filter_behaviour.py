@@ -432,12 +432,13 @@ def test_a_turn_rate_state_tracks_a_turning_car(check_params):
     across it (the README). Off by default: it costs the straight cars (README)."""
     params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5, face_heading_concentration=0.0)
     results = [check_scene(params, synthetic.vehicle_scene("turning", 7.0, 0.0), lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
-    dynamic_1s = np.mean([r.moving_dynamic_share[10] for r in results])
-    error_2s = np.mean([r.mean_velocity_error[20] for r in results])
-    cell_error_2s = np.mean([r.cell_velocity_error[20] for r in results])
-    print(f"turning 7 m/s, turn-rate noise 0.5 rad/s/sqrt(s) (seeds {SEEDS}): dynamic-dominant after 1 s {dynamic_1s:.2f}; "
-          f"error after 2 s: mean {error_2s:.2f}, per cell {cell_error_2s:.2f} m/s; "
-          f"spread {np.mean([r.velocity_spread[20] for r in results]):.2f} m/s")
+    at_1s, at_2s = ([observed_for(r, seconds) for r in results] for seconds in (1.0, 2.0))
+    dynamic_1s = np.mean([r.moving_dynamic_share[t] for r, t in zip(results, at_1s)])
+    error_2s = np.mean([r.mean_velocity_error[t] for r, t in zip(results, at_2s)])
+    cell_error_2s = np.mean([r.cell_velocity_error[t] for r, t in zip(results, at_2s)])
+    print(f"turning 7 m/s, turn-rate noise 0.5 rad/s/sqrt(s) (seeds {SEEDS}): dynamic-dominant after 1 s observed "
+          f"{dynamic_1s:.2f}; error after 2 s observed: mean {error_2s:.2f}, per cell {cell_error_2s:.2f} m/s; "
+          f"spread {np.mean([r.velocity_spread[t] for r, t in zip(results, at_2s)]):.2f} m/s")
     assert dynamic_1s >= 0.9
     assert error_2s < 0.6
     assert cell_error_2s < 1.0

@@ -35,6 +35,7 @@ from dogm_jax.sim import synthetic
 from dogm_jax.sim.lidar import LidarSpec
 
 OBSERVED_OCCUPANCY = 0.3
+FRAME_DT_S = 0.1  # `check_scene` simulates its scenes at 10 Hz
 
 
 class FrameCheck(NamedTuple):
@@ -64,7 +65,7 @@ def _masks(grid, boxes):
 
 def check_scene(params: FilterParams, scene: synthetic.CheckScene, *, lidar: LidarSpec = LidarSpec(), seed: int = 0) -> FrameCheck:
     """Simulate ``scene`` (lidar noise from ``seed``), run the filter (seed + 1) and measure it."""
-    seq = synthetic.simulate(scene.world, scene.num_frames, 0.1, jax.random.key(seed), lidar, ego_velocity=scene.ego_velocity)
+    seq = synthetic.simulate(scene.world, scene.num_frames, FRAME_DT_S, jax.random.key(seed), lidar, ego_velocity=scene.ego_velocity)
     state = dogm.init(params)
     keys = jax.random.split(jax.random.key(seed + 1), scene.num_frames)
     static_ids, moving_ids, parked_ids = (np.asarray(ids, np.int64) for ids in (scene.static_ids, scene.moving_ids, scene.parked_ids))
@@ -93,7 +94,7 @@ def check_scene(params: FilterParams, scene: synthetic.CheckScene, *, lidar: Lid
         car = masks[moving_ids[0]] & observed if len(moving_ids) else np.zeros_like(observed)
         rows["moving_cells"].append(car.sum())
         rows["moving_dynamic_share"].append(_share(dynamic[car] > static[car]))
-        truth = synthetic.velocities_at(scene.world, t * 0.1)[moving_ids[0]] if len(moving_ids) else np.zeros(2)
+        truth = synthetic.velocities_at(scene.world, t * FRAME_DT_S)[moving_ids[0]] if len(moving_ids) else np.zeros(2)
         rows["true_speed"].append(float(np.hypot(*truth)))
         mean, cov = (np.asarray(a) for a in _velocity(state, params))
         weight = dynamic[car]
@@ -110,9 +111,6 @@ def check_scene(params: FilterParams, scene: synthetic.CheckScene, *, lidar: Lid
             for name in ("speed", "mean_velocity_error", "cell_velocity_error", "velocity_spread"):
                 rows[name].append(np.nan)
     return FrameCheck(**{name: np.asarray(values, np.float64) for name, values in rows.items()})
-
-
-FRAME_DT_S = 0.1  # `check_scene` simulates its scenes at 10 Hz
 
 
 def observed_for(check: FrameCheck, seconds: float) -> int:
