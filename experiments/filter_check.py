@@ -1,7 +1,7 @@
 """How the DOGM filter separates static from dynamic and estimates velocities, over seeds.
 
     python -m experiments.filter_check [--seeds 0 1 2] [--grids small paper] [--out out/filter_check]
-                                       [--turn-rate-noise 0.5] [--face-heading 0]
+                                       [--turn-rate-noise 0.5] [--face-heading 0] [--face-turn-rate 0]
 
 Runs `dogm_jax.eval.filter_check.check_scene` on the check scenes of `dogm_jax.sim.synthetic`
 (the ego driving toward a wall past a parked car, a pole and an occluder at 5 and 10 m/s; a car
@@ -14,10 +14,11 @@ over the seeds with [min, max]. Writes
 
 Grids: ``small`` = 50 x 30 m at 0.2 m with 2^16 particles (the tests' check grid); ``paper`` =
 the paper's 60 x 60 m at 0.1 m with 2^18 particles. The lidar: 32 rings x 1084 azimuths, 60 m.
-``--turn-rate-noise``: `FilterParams.turn_rate_noise_rad_per_sqrt_s` (0, the default: particles
-move straight; above 0: coordinated-turn particles). ``--face-heading``:
-`FilterParams.face_heading_concentration` (the default 6; 0: the filter without the face heading,
-which the turn-rate option is meant to be used with).
+``--turn-rate-noise``: `FilterParams.turn_rate_noise_rad_per_sqrt_s` (the default 0.25:
+coordinated-turn particles; 0: they move straight, and the face turn rate does nothing).
+``--face-heading``: `FilterParams.face_heading_concentration` (the default 6; 0: the filter
+without the face heading). ``--face-turn-rate``: `FilterParams.face_turn_rate_std_rad_per_s` and
+``edge_turn_gate_rad_per_s`` together (the defaults, 1.5 and 0.15, for anything but 0; 0: both off).
 """
 
 from __future__ import annotations
@@ -76,18 +77,25 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--grids", nargs="+", default=["small", "paper"], choices=sorted(GRIDS))
     p.add_argument("--out", default="out/filter_check")
-    p.add_argument("--turn-rate-noise", type=float, default=0.0, help="FilterParams.turn_rate_noise_rad_per_sqrt_s (default 0)")
-    p.add_argument("--face-heading", type=float, default=FilterParams().face_heading_concentration,
+    defaults = FilterParams()
+    p.add_argument("--turn-rate-noise", type=float, default=defaults.turn_rate_noise_rad_per_sqrt_s,
+                   help="FilterParams.turn_rate_noise_rad_per_sqrt_s (default %(default)s; 0: straight particles)")
+    p.add_argument("--face-heading", type=float, default=defaults.face_heading_concentration,
                    help="FilterParams.face_heading_concentration (default %(default)s; 0: off)")
+    p.add_argument("--face-turn-rate", choices=["on", "0"], default="on",
+                   help="the face turn rate and the edge velocity's turn gate at their defaults (on) or off (0)")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for grid_name in args.grids:
         params = GRIDS[grid_name].replace(turn_rate_noise_rad_per_sqrt_s=args.turn_rate_noise,
                                           face_heading_concentration=args.face_heading)
+        if args.face_turn_rate == "0":
+            params = params.replace(face_turn_rate_std_rad_per_s=0.0, edge_turn_gate_rad_per_s=0.0)
         g = params.grid
         print(f"\n### {grid_name}: {g.rows} x {g.cols} cells at {g.resolution_m} m, {params.num_particles} particles; "
-              f"turn-rate noise {args.turn_rate_noise} rad/s/sqrt(s); face heading {args.face_heading}; seeds {args.seeds}; "
+              f"turn-rate noise {args.turn_rate_noise} rad/s/sqrt(s); face heading {args.face_heading}; face turn rate "
+              f"{params.face_turn_rate_std_rad_per_s} rad/s, edge turn gate {params.edge_turn_gate_rad_per_s} rad/s; seeds {args.seeds}; "
               f"mean [min, max]\n", flush=True)
         all_results = {name: [check_scene(params, make(), lidar=LIDAR, seed=s) for s in args.seeds] for name, make in SCENES.items()}
         columns = list(summarise(next(iter(all_results.values()))).keys())

@@ -134,13 +134,14 @@ def test_a_config_without_the_edge_velocity_keeps_the_digests_of_before_it():
 
 
 def test_a_config_without_the_turn_rate_keeps_the_digests_of_before_it():
-    """A zero turn-rate noise (the default: straight-moving particles, the filter from before the
-    turn rate) is left out of a stored config, so the digests of datasets built without it stay;
-    a stored config that has it reads back with it."""
+    """A zero turn-rate noise (straight-moving particles, the filter from before the turn rate) is
+    left out of a stored config, so the digests of datasets built without it stay; a stored config
+    that has it (the default, 0.25) reads back with it."""
     from dogm_jax.data.build import BuildConfig, config_from_json
     from dogm_jax.filter.params import TURN_FIELDS
-    off = BuildConfig()
-    on = dataclasses.replace(off, filter=off.filter.replace(turn_rate_noise_rad_per_sqrt_s=0.5))
+    on = BuildConfig()
+    assert on.filter.turn_rate_noise_rad_per_sqrt_s > 0
+    off = dataclasses.replace(on, filter=on.filter.replace(turn_rate_noise_rad_per_sqrt_s=0.0))
     stored_off, stored_on = json.loads(off.to_json()), json.loads(on.to_json())
     assert not set(TURN_FIELDS) & set(stored_off["filter"]) and set(TURN_FIELDS) <= set(stored_on["filter"])
     assert config_from_json(stored_off) == off and config_from_json(stored_on) == on
@@ -178,7 +179,8 @@ def test_a_config_without_the_vacancy_arrival_gate_keeps_the_digests_of_before_i
         stored = json.loads(module.get_config().data.to_json())["filter"]
         assert "vacancy_arrival_gate" not in stored and stored["motion_memory_s"] == 0.5 and "edge_velocity" not in stored
         assert "vacancy_arrival_time_s" not in stored and "reveal_guard" not in stored
-        assert "face_heading_concentration" not in stored
+        assert "face_heading_concentration" not in stored and "turn_rate_noise_rad_per_sqrt_s" not in stored
+        assert "face_turn_rate_std_rad_per_s" not in stored and "edge_turn_gate_rad_per_s" not in stored
 
 
 def test_a_config_without_the_face_heading_reads_back_without_it():
@@ -191,6 +193,21 @@ def test_a_config_without_the_face_heading_reads_back_without_it():
     assert stored_on["filter"]["face_heading_concentration"] > 0 and "face_heading_concentration" not in stored_off["filter"]
     assert config_from_json(stored_on) == on and config_from_json(stored_off) == off
     assert config_from_json(stored_off).filter.face_heading_concentration == 0.0
+
+
+def test_a_config_without_the_face_turn_rate_reads_back_without_it():
+    """The face turn rate's likelihood and the edge velocity's turn gate (on by default) are
+    stored; a stored config without them (every dataset built before them) reads back with both
+    off, and a config with them off stores what it stored before."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    fields = ("face_turn_rate_std_rad_per_s", "edge_turn_gate_rad_per_s")
+    on = BuildConfig()
+    off = dataclasses.replace(on, filter=on.filter.replace(**{name: 0.0 for name in fields}))
+    stored_on, stored_off = json.loads(on.to_json()), json.loads(off.to_json())
+    assert all(stored_on["filter"][name] > 0 for name in fields) and not set(fields) & set(stored_off["filter"])
+    assert config_from_json(stored_on) == on and config_from_json(stored_off) == off
+    read_back = config_from_json(stored_off).filter
+    assert read_back.face_turn_rate_std_rad_per_s == 0.0 and read_back.edge_turn_gate_rad_per_s == 0.0
 
 
 def test_a_config_without_the_reveal_guard_reads_back_without_it():

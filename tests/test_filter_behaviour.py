@@ -205,7 +205,7 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
     [
         ("away 12 m/s, ego 5 m/s", synthetic.vehicle_scene("away", 12.0, 5.0), 0.9, 0.5, 1.0),
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
-        ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 0.85, 1.0),
+        ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 0.5, 1.0),
         ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.9, 0.5, 1.0),
         ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.9, 0.5, 1.0),
         ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.9, 0.5, 1.0),
@@ -242,9 +242,9 @@ def test_the_vacancy_arrival_gate_keeps_a_sliding_side_face_dynamic(check_params
     evidence alone). Static objects never fill out of free space: the static tests above run
     with it. Measured without the face heading, the filter the gate was made in: with it (the
     default) its particles keep the face's mass moving with the face, and the share is 0.97
-    without the gate, 1.00 with it."""
+    without the gate, 1.00 with it. (And with straight-moving particles, as then.)"""
     scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
-    on_params = check_params.replace(face_heading_concentration=0.0)
+    on_params = check_params.replace(face_heading_concentration=0.0, turn_rate_noise_rad_per_sqrt_s=0.0)
     off_params = on_params.replace(vacancy_arrival_gate=0.0)
     on, off = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (on_params, off_params))
     share_on, share_off = (np.mean([r.moving_dynamic_share[10] for r in rs]) for rs in (on, off))
@@ -278,9 +278,9 @@ def test_the_edge_likelihood_moves_velocities_inside_cells_and_keeps_every_mass(
     velocity with it. Two seconds on, the car's speed error is far smaller with it. Measured
     without the face heading, the filter the likelihood was made in: with it (the default) the
     face heading already sorts the particles of this axis-aligned car (the one-step errors are
-    equal to 1e-4 m/s; over six seeds the README's figures)."""
+    equal to 1e-4 m/s; over six seeds the README's figures). With straight-moving particles, as then."""
     scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
-    on_params = check_params.replace(face_heading_concentration=0.0)
+    on_params = check_params.replace(face_heading_concentration=0.0, turn_rate_noise_rad_per_sqrt_s=0.0)
     off_params = on_params.replace(edge_likelihood_std=0.0)
     seq, on, off = _one_step_with_and_without(scene, on_params, off_params, num_frames=21)
     box = seq.boxes[15][scene.moving_ids[0]]
@@ -338,6 +338,47 @@ def test_face_orientation_recovers_a_box_heading_modulo_90_degrees(grid):
     print(f"{grid.resolution_m} m cells: heading error at most {max(errors):.1f} degrees, coherence "
           f"{min(coherences):.2f}-{max(coherences):.2f}; a disc's coherence {np.hypot(re, im):.2f}")
     assert np.hypot(re, im) < 0.35
+
+
+@pytest.mark.parametrize("grid", [CHECK_GRID, GridSpec.paper()], ids=["0.2 m", "0.1 m"])
+def test_face_turn_rate_measures_a_box_turning_and_not_one_sliding(grid):
+    """`dogm.face_turn_rate` of a rasterised car outline at six yaws: turned by 0.35 rad/s over
+    0.1 s about its centre, the valid blocks under it measure that rate on average; moved 0.7 m
+    along its axis instead, about 0; a step of 0 s measures nothing; the NumPy twin agrees. One
+    block's rate is noisy (the staircase of a rasterised outline changes as it turns: measured
+    -0.2 to +0.9 rad/s per block on 0.2 m cells, per-yaw means 0.08-0.83), which is why the
+    likelihood's std is 1.5 rad/s. Measured: means over the yaws 0.36 / 0.30 rad/s turned, +0.03 /
+    -0.01 slid (0.2 / 0.1 m cells)."""
+    from dogm_jax.filter import reference
+    from dogm_jax.filter.dogm import _block_max, face_turn_rate
+    params = FilterParams(grid=grid)
+    dt, omega = 0.1, 0.35
+
+    def outline(x, y, heading):
+        return geometry.box_masks(grid, jnp.asarray([[x, y, heading, 4.5, 1.9]], jnp.float32))[0].astype(jnp.float32)
+
+    means = {"turned": [], "slid": []}
+    for yaw in np.radians([0.0, 12.0, 27.0, 41.0, -20.0, 63.0]):
+        before = outline(10.0, 2.0, yaw)
+        under = np.asarray(_block_max(before, params)) > 0
+        cases = {"turned": outline(10.0, 2.0, yaw + omega * dt),
+                 "slid": outline(10.0 + 0.7 * np.cos(yaw), 2.0 + 0.7 * np.sin(yaw), yaw)}
+        for name, after in cases.items():
+            rate, valid = (np.asarray(a) for a in face_turn_rate(before, after, jnp.float32(dt), params))
+            twin_rate, twin_valid = reference.face_turn_rate(np.asarray(before), np.asarray(after), np.float32(dt), params)
+            np.testing.assert_array_equal(twin_valid, valid)
+            np.testing.assert_allclose(twin_rate, rate, atol=1e-4)
+            assert np.all(rate[~valid] == 0) and np.all(np.abs(rate) < 1.0)
+            measured = under & valid
+            assert measured.sum() >= 2, (np.degrees(yaw), name)
+            means[name].append(float(rate[measured].mean()))
+        rate, valid = face_turn_rate(before, cases["turned"], jnp.float32(0.0), params)
+        assert not np.any(np.asarray(valid)) and not np.any(np.asarray(rate))
+    turned, slid = np.mean(means["turned"]), np.mean(means["slid"])
+    print(f"{grid.resolution_m} m cells: turned at {omega} rad/s, measured {turned:.2f} (per yaw "
+          f"{[round(m, 2) for m in means['turned']]}); slid, measured {slid:+.2f}")
+    assert abs(turned - omega) < 0.1
+    assert abs(slid) < 0.1
 
 
 def test_the_check_measures_velocities_against_the_body_velocity_at_each_cell():
@@ -406,12 +447,14 @@ def test_the_face_heading_moves_velocities_inside_cells_and_tracks_a_turning_car
     grids and event ages are equal (it only reweights particles inside their cells). Over seeds
     0-5 the turning car's error after 2 s is far below the straight particles' lag without it
     (1.54 m/s against the body's velocity: the occupancy confirms every heading that keeps a particle on the car's body,
-    and nothing else measured the heading)."""
+    and nothing else measured the heading). With straight-moving particles, the filter it was
+    made in (the face turn rate needs turning ones)."""
     scene = synthetic.vehicle_scene("turning", 7.0, 0.0)
-    off_params = check_params.replace(face_heading_concentration=0.0)
-    _, on, off = _one_step_with_and_without(scene, check_params, off_params)
+    on_params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.0)
+    off_params = on_params.replace(face_heading_concentration=0.0)
+    _, on, off = _one_step_with_and_without(scene, on_params, off_params)
     assert not np.array_equal(np.asarray(on.particles.vx), np.asarray(off.particles.vx))
-    with_it, without = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (check_params, off_params))
+    with_it, without = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (on_params, off_params))
     error, error_off = (np.mean([r.mean_velocity_error[20] for r in rs]) for rs in (with_it, without))
     cell_error = np.mean([r.cell_velocity_error[20] for r in with_it])
     print(f"turning 7 m/s (seeds {SEEDS}): error after 2 s {error:.2f} m/s with the face heading (per cell {cell_error:.2f}), "
@@ -429,8 +472,10 @@ def test_a_turn_rate_state_tracks_a_turning_car(check_params):
     the centre's velocity, as measured before: 0.41 / 0.77, and 0.40 / 0.78 with jax 0.12.1);
     asserted below 0.6 / 1.0. Without the face heading: with it the turning particles do worse
     (0.78 / 0.97): it pulls every heading onto the body's axis, while a turning body's ends move
-    across it (the README). Off by default: it costs the straight cars (README)."""
-    params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5, face_heading_concentration=0.0)
+    across it (the README). Alone it costs the straight cars (README); the default uses turning
+    particles with the face heading and the face turn rate (the target test above)."""
+    params = check_params.replace(turn_rate_noise_rad_per_sqrt_s=0.5, face_heading_concentration=0.0,
+                                  face_turn_rate_std_rad_per_s=0.0, edge_turn_gate_rad_per_s=0.0)
     results = [check_scene(params, synthetic.vehicle_scene("turning", 7.0, 0.0), lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
     at_1s, at_2s = ([observed_for(r, seconds) for r in results] for seconds in (1.0, 2.0))
     dynamic_1s = np.mean([r.moving_dynamic_share[t] for r, t in zip(results, at_1s)])

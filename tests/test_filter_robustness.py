@@ -84,13 +84,14 @@ def test_vmap_over_a_batch_equals_each_sequence(small_params, simulate_small):
         chex.assert_trees_all_close(out_b.image[i], out_i.image, atol=1e-5)
 
 
-@pytest.mark.parametrize("turn_rate_noise, edge_likelihood_std, face_heading", [(0.0, 0.15, 6.0), (0.5, 0.15, 6.0), (0.0, 0.0, 0.0),
-                                                                              (0.0, 0.0, 6.0)])
+@pytest.mark.parametrize("turn_rate_noise, edge_likelihood_std, face_heading", [(0.25, 0.15, 6.0), (0.0, 0.15, 6.0), (0.5, 0.15, 6.0),
+                                                                              (0.0, 0.0, 0.0), (0.0, 0.0, 6.0)])
 def test_jax_step_matches_the_numpy_reference_on_the_same_random_numbers(small_params, simulate_small, turn_rate_noise,
                                                                          edge_likelihood_std, face_heading):
-    """Step by step from the same state and noise, the grids agree (with straight-moving
-    particles, the default, and with turning ones; with the edge likelihood and the face heading,
-    the default, without both, and with the face heading alone).
+    """Step by step from the same state and noise, the grids agree (with turning particles, the
+    face turn rate and the edge velocity's turn gate, the default, and with straight-moving
+    particles, without those two; with the edge likelihood and the face heading, the default,
+    without both, and with the face heading alone).
 
     float32 sums run in a different order in XLA and NumPy, so a rare discrete decision (a
     particle exactly on a cell edge, a resampling count at a boundary) can flip. We allow at most

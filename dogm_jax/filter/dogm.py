@@ -8,9 +8,8 @@ One step (`step`) is: inverse sensor model -> predict -> update -> birth -> resa
 
 Predict (dt seconds): every mass keeps a fraction ``keep = exp(-dt / tau)``, the rest ages into U.
 F and S stay in their cells; particles move at constant velocity with process noise (or, with
-``turn_rate_noise_rad_per_sqrt_s > 0``, in a coordinated turn: each particle's velocity turns at
-its own turn rate, a random walk; off by default, since it tracks turning cars better and straight
-ones worse) and carry the dynamic mass into the cells they reach (``D_p = segment_sum(weights)``,
+``turn_rate_noise_rad_per_sqrt_s > 0``, the default, in a coordinated turn: each particle's
+velocity turns at its own turn rate, a random walk that the face turn rate below measures) and carry the dynamic mass into the cells they reach (``D_p = segment_sum(weights)``,
 capped at 1); incoming dynamic mass displaces F and S proportionally. The net dynamic mass that
 clearly leaves a cell (more than ``vacancy_threshold`` of it) becomes *vacated* unknown mass, which
 the measurement resolves: free where the scan sees free space, static where it still sees occupancy
@@ -81,6 +80,16 @@ and its coherence ``c`` in [0, 1] are a heading measurement; persistent particle
 1 m/s are reweighted by the von Mises likelihood ``exp(kappa c (cos 4 (theta - psi) - 1))`` of
 their heading ``theta`` (``kappa = face_heading_concentration``), each cell's mass kept.
 
+Face turn rate (`face_turn_rate`, `face_turn_rate_likelihood`, on by default with turning
+particles): a heading measured afresh each scan still lags a turn, because the particles'
+headings follow it only by their random walk (5.8 degrees behind after 2 s at 0.35 rad/s). A
+rigid body's faces all turn at its yaw rate, so the rotation of the faces' orientation of the
+posterior occupancy between two steps is a turn-rate measurement per block; the persistent
+particles' turn rates are reweighted by its Gaussian likelihood. And where the particles of a
+block's neighbourhood turn (a mean above ``edge_turn_gate_rad_per_s``), the edge velocity is not
+used: its plane fits assume translation, and on a turning car they mix a side's outward sweep
+with its front end's slide and ask for more speed than the body has.
+
 Where the choices come from: the four states, static mass without particles and birth out of
 unknown space follow CMCDOT (Rummelhard et al. 2015); the persistent/newborn split with p_B, the
 Dempster-Shafer combination and the multiplicative particle reweighting follow Nuss et al. (2018),
@@ -97,7 +106,9 @@ heading that object-level lidar trackers take from an L-shape or box fit of a ca
 (e.g. Zhang et al. 2017, "Efficient L-shape fitting for vehicle detection using laser scanners"),
 measured per block without segmenting objects, as the four-fold orientation field of image
 analysis (the ``exp(4 i phi)`` average of structure-tensor methods); none of the three filters
-above uses the shape of the occupancy for the particles' velocities.
+above uses the shape of the occupancy for the particles' velocities. The turning particles are
+the coordinated-turn model of target tracking (as in IMM trackers' CT mode); their turn rate
+measured from the faces' rotation is this implementation's own.
 
 Everything is static-shaped: `jit`, `vmap` (batches of sequences) and `lax.scan` (time, in `run`)
 apply without retracing. Randomness is explicit: `draw_step_noise` draws every random number a
@@ -222,6 +233,18 @@ def uses_face_heading(params: FilterParams) -> bool:
     """Whether the step reweights particles by the faces' heading (static:
     ``face_heading_concentration > 0``; see `face_heading_likelihood`)."""
     return params.face_heading_concentration > 0
+
+
+def uses_face_turn_rate(params: FilterParams) -> bool:
+    """Whether the step tests the turning particles' turn rates against the faces' rotation
+    (static: turning particles and ``face_turn_rate_std_rad_per_s > 0``; see `face_turn_rate`)."""
+    return turns(params) and params.face_turn_rate_std_rad_per_s > 0
+
+
+def uses_edge_turn_gate(params: FilterParams) -> bool:
+    """Whether the edge velocity is left out where the particles turn (static: turning particles,
+    the edge velocity and ``edge_turn_gate_rad_per_s > 0``; see `local_mean_velocity`)."""
+    return turns(params) and params.edge_velocity and params.edge_turn_gate_rad_per_s > 0
 
 
 def draw_step_noise(key, params: FilterParams) -> StepNoise:
@@ -570,16 +593,19 @@ def systematic_indices(weights, num_samples: int, u0, *, with_counts: bool = Fal
     return (indices, counts) if with_counts else indices
 
 
-def local_mean_velocity(particles: Particles, block, params: FilterParams):
+def local_mean_velocity(particles: Particles, block, params: FilterParams, *, with_turn_rate: bool = False):
     """Weighted mean velocity ``(Hc, Wc, 2)`` of the particles in each block's neighbourhood
     (see `motion_blocks`) and ``(Hc, Wc)`` their total weight; ``block``: ``(N,)`` int32 the
-    particles' blocks (`block_index` of their cells)."""
+    particles' blocks (`block_index` of their cells). ``with_turn_rate`` (static): their mean
+    turn rate ``(Hc, Wc)`` too, from the same segment sum, as a third result."""
     _, hc, wc = motion_blocks(params)
     w = particles.weight
-    sums = jax.ops.segment_sum(jnp.stack([w, w * particles.vx, w * particles.vy], -1), block, hc * wc)
-    sums = _neighbourhood(sums.reshape(hc, wc, 3), jax.lax.add, 0.0)
+    columns = [w, w * particles.vx, w * particles.vy] + ([w * particles.turn_rate] if with_turn_rate else [])
+    sums = jax.ops.segment_sum(jnp.stack(columns, -1), block, hc * wc)
+    sums = _neighbourhood(sums.reshape(hc, wc, len(columns)), jax.lax.add, 0.0)
     mass = sums[..., 0]
-    return sums[..., 1:] / jnp.maximum(mass, _TINY)[..., None], mass
+    means = sums[..., 1:] / jnp.maximum(mass, _TINY)[..., None]
+    return (means[..., :2], mass, means[..., 2]) if with_turn_rate else (means, mass)
 
 
 def edge_events(previous_age, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
@@ -906,6 +932,55 @@ def face_heading_likelihood(particles: Particles, block, orientation, params: Fi
     return jnp.where(fast, jnp.exp(params.face_heading_concentration * (agreement - coherence)), 1.0)
 
 
+# The faces' rotation measures a turn rate only where the faces are clear in both steps (their
+# coherence, `face_orientation`, above this) and the rate is one a car can turn at: an object
+# coming into view or a face seen from a new angle changes the orientation by far more.
+_FACE_TURN_MIN_COHERENCE = 0.6
+_FACE_TURN_MAX_RAD_PER_S = 1.0
+
+
+def face_turn_rate(previous_occupancy, occupancy, dt, params: FilterParams):
+    """How fast the faces around each block turned since the previous step: a turn-rate measurement.
+
+    A rigid body's faces all turn at its yaw rate, and the four-fold orientation of
+    `face_orientation` turns four times as fast, so ``arg(z_t conj(z_t-1)) / (4 dt)`` is the
+    rate. Both orientations are of the filter's posterior occupancy (S + D), so that nothing
+    but the grids is carried from step to step. Against the particles' own turn rates (the
+    coordinated-turn particles of `predict`) it removes the lag of a heading that only a
+    random walk follows (the README's turning car: 5.8 degrees behind after 2 s without it).
+
+    Args:
+      previous_occupancy: ``(H, W)`` S + D of the previous step's posterior.
+      occupancy: ``(H, W)`` S + D of this step's update.
+      dt: this step's seconds.
+    Returns:
+      ``(rate (Hc, Wc) rad/s, valid (Hc, Wc) bool)``: valid where both orientations are
+      coherent (`_FACE_TURN_MIN_COHERENCE`), the rate is below `_FACE_TURN_MAX_RAD_PER_S` and
+      ``dt > 0``; the rate is 0 elsewhere.
+    """
+    before = face_orientation(previous_occupancy, params)
+    now = face_orientation(occupancy, params)
+    # z_t conj(z_t-1), as (real, imaginary)
+    real = now[..., 0] * before[..., 0] + now[..., 1] * before[..., 1]
+    imaginary = now[..., 1] * before[..., 0] - now[..., 0] * before[..., 1]
+    rate = jnp.arctan2(imaginary, real) / (4.0 * jnp.maximum(dt, _TINY))
+    coherent = (jnp.hypot(now[..., 0], now[..., 1]) > _FACE_TURN_MIN_COHERENCE) & (
+        jnp.hypot(before[..., 0], before[..., 1]) > _FACE_TURN_MIN_COHERENCE)
+    valid = coherent & (jnp.abs(rate) < _FACE_TURN_MAX_RAD_PER_S) & (dt > 0)
+    return jnp.where(valid, rate, 0.0), valid
+
+
+def face_turn_rate_likelihood(particles: Particles, block, rate, valid, params: FilterParams):
+    """``(N,)``: the Gaussian likelihood (std ``face_turn_rate_std_rad_per_s``) of each particle's
+    turn rate under its block's `face_turn_rate` (``rate``, ``valid`` ``(Hc, Wc)``); 1 where that
+    is not valid. ``block``: ``(N,)`` int32 the particles' blocks."""
+    # One gather per particle from a materialised table (fused, the two Sobel passes behind it
+    # would be recomputed per particle: `fusion`).
+    table = fusion.materialise(jnp.stack([rate, valid.astype(jnp.float32)], -1).reshape(-1, 2))[block]
+    error = particles.turn_rate - table[:, 0]
+    return jnp.where(table[:, 1] > 0, jnp.exp(-0.5 / params.face_turn_rate_std_rad_per_s**2 * error * error), 1.0)
+
+
 def _reweight_in_cells(particles: Particles, likelihood, cell, cell_mass, params: FilterParams) -> Particles:
     """The particles' weights times ``likelihood`` ``(N,)``, renormalised so that each cell's
     weights still sum to ``cell_mass`` ``(H, W)``: the grids are unchanged, only the velocity
@@ -940,11 +1015,24 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     # The particles' blocks from a cell -> block table: the integer divisions of `block_index`
     # cost ~0.6 ms per pass over 2^18 particles on a 2-core CPU, and XLA repeated them per consumer.
     block = jnp.asarray(_cell_block_table(params))[pred.cell]
-    near_velocity, near_mass = local_mean_velocity(persistent, block, params)
+    if uses_edge_turn_gate(params):
+        near_velocity, near_mass, near_turn_rate = local_mean_velocity(persistent, block, params, with_turn_rate=True)
+        # The edge fits assume translation. On a turning car a block's events mix the outward
+        # sweep of a side with the slide of its front end, and the plane through both asks for
+        # more speed than the body has (the README's turning car: normal speeds 20-60 % above the body's).
+        turning_here = (jnp.abs(near_turn_rate) > params.edge_turn_gate_rad_per_s) & (near_mass > params.informed_birth_min_mass)
+        edge_valid = edge_valid & ~turning_here
+    else:
+        near_velocity, near_mass = local_mean_velocity(persistent, block, params)
     # The velocity measurements of the persistent particles: one likelihood, one renormalisation.
     likelihood = None
+    if uses_face_turn_rate(params):
+        occupancy = post.static + post.dynamic_persistent + post.dynamic_birth
+        rate, rate_valid = face_turn_rate(state.static + state.dynamic, occupancy, dt, params)
+        likelihood = face_turn_rate_likelihood(persistent, block, rate, rate_valid, params)
     if uses_edge_likelihood(params):
-        likelihood = edge_likelihood(persistent, block, constraints, edge_valid, near_velocity, near_mass, params)
+        edges = edge_likelihood(persistent, block, constraints, edge_valid, near_velocity, near_mass, params)
+        likelihood = edges if likelihood is None else likelihood * edges
     if uses_face_heading(params):
         face = face_heading_likelihood(persistent, block, face_orientation(evidence.occupied, params), params)
         likelihood = face if likelihood is None else likelihood * face

@@ -3,7 +3,8 @@
 `FilterParams` is a pytree: the float parameters are leaves (changing them does not recompile a
 jitted step) and the ones that decide what is compiled (grid, particle counts, azimuth bins, the
 no-return policy, the motion radius, the edge velocity, the turn-rate noise, the edge
-likelihood's std and the face heading's concentration, whose zeros switch them off) are static
+likelihood's std, the face heading's concentration and the face turn rate's std and gate, whose
+zeros switch them off) are static
 metadata. Pass it to `vmap` with ``in_axes=None``.
 """
 
@@ -19,7 +20,7 @@ from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
                   "reveal_guard", "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std",
-                  "face_heading_concentration")
+                  "face_heading_concentration", "face_turn_rate_std_rad_per_s", "edge_turn_gate_rad_per_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,10 +53,11 @@ class FilterParams:
       position_noise_m_per_sqrt_s: position jitter of the particles, std per sqrt(second).
       turn_rate_noise_rad_per_sqrt_s (static: 0 compiles a step without turn rates): random walk
         of the particles' turn rate (coordinated-turn motion: each particle's velocity turns at
-        its own rate), std per sqrt(second). 0 (the default): the turn rate stays 0 and the
-        particles move straight (constant velocity), bit for bit the filter from before the turn
-        rate. On, a turning car is tracked better and straight ones worse (the README's table):
-        off until a mixture of the two models decides it.
+        its own rate), std per sqrt(second); newborns start straight. 0: the turn rate stays 0 and
+        the particles move straight (constant velocity), bit for bit the filter from before the
+        turn rate, and what a stored config without the field ran. The default, 0.25, is for the
+        face turn rate below, which measures it; alone, it tracks a turning car better and
+        straight ones worse (the README).
       birth_velocity_std_mps: std of each velocity component of newborn particles.
       max_speed_mps: newborn velocities are clipped to this speed (> 0).
       informed_birth_std_mps / informed_birth_min_mass: every other newborn particle is born
@@ -132,6 +134,17 @@ class FilterParams:
         4 (theta - psi) - 1))`` that reweights the persistent particles by how well their heading
         lies along or across the faces around their block (>= 0; 0 switches it off: the filter
         from before it, bit for bit, and what a stored config without the field ran).
+
+    Face turn rate (the faces' rotation between two steps as a turn-rate measurement; see
+    `dogm.face_turn_rate`; both need turning particles, ``turn_rate_noise_rad_per_sqrt_s > 0``,
+    and do nothing without them):
+      face_turn_rate_std_rad_per_s (static): std of the Gaussian likelihood of each persistent
+        particle's turn rate under the rate its block's faces turned at (>= 0; 0 switches it off,
+        what a stored config without the field ran).
+      edge_turn_gate_rad_per_s (static): the edge velocity (its likelihood and the newborns born
+        at it) is not used in a block whose particles turn at a mean rate above this: the edge
+        fits assume a translating object, and on a turning one they are biased (>= 0; 0: used
+        everywhere, what a stored config without the field ran).
     """
 
     grid: GridSpec = dataclasses.field(default_factory=GridSpec.paper)
@@ -152,7 +165,7 @@ class FilterParams:
     ageing_time_constant_s: float = 2.0
     velocity_noise_mps_per_sqrt_s: float = 1.0
     position_noise_m_per_sqrt_s: float = 0.2
-    turn_rate_noise_rad_per_sqrt_s: float = 0.0
+    turn_rate_noise_rad_per_sqrt_s: float = 0.25
     birth_velocity_std_mps: float = 8.0
     max_speed_mps: float = 30.0
     informed_birth_std_mps: float = 1.0
@@ -179,6 +192,8 @@ class FilterParams:
     edge_likelihood_floor: float = 0.1
     edge_likelihood_gate: float = 0.3
     face_heading_concentration: float = 6.0
+    face_turn_rate_std_rad_per_s: float = 1.5
+    edge_turn_gate_rad_per_s: float = 0.15
 
     def __post_init__(self):
         # Data fields become tracers inside jit / vmap: they are checked when they hold plain values.
@@ -199,7 +214,8 @@ class FilterParams:
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
             "edge_min_fit": number(0, 1, hi_open=True), "edge_max_residual": non_negative, "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
-            "face_heading_concentration": non_negative,
+            "face_heading_concentration": non_negative, "face_turn_rate_std_rad_per_s": non_negative,
+            "edge_turn_gate_rad_per_s": non_negative,
         }, skip_unless_concrete=tuple(f.name for f in dataclasses.fields(self) if f.name not in _STATIC_FIELDS))
         if _is_concrete_number(self.min_range_m) and _is_concrete_number(self.max_range_m):
             if self.min_range_m >= self.max_range_m:
@@ -228,10 +244,11 @@ TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate,
-# the reveal guard or the face heading without them (see `read_stored_fields` for the edge likelihood, the edge
+# the reveal guard, the face heading or the face turn rate without them (see `read_stored_fields` for the edge likelihood, the edge
 # velocity's residual test and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
-                       "reveal_guard": False, "face_heading_concentration": 0.0}
+                       "reveal_guard": False, "face_heading_concentration": 0.0, "face_turn_rate_std_rad_per_s": 0.0,
+                       "edge_turn_gate_rad_per_s": 0.0}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -257,7 +274,8 @@ def stored_fields(fields: dict) -> dict:
     without the edge velocity its parameters change nothing and are left out; so is every field
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
-    before it, whose time constant is then left out too; no reveal guard; no face heading), a zero
+    before it, whose time constant is then left out too; no reveal guard; no face heading; no face
+    turn rate), a zero
     ``edge_max_residual`` and, with a zero ``edge_likelihood_std``, the edge likelihood's
     fields, so a dataset or a run of the filter without them has the config (and the digests)
     of one from before they existed.

@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from dogm_jax.filter import sensor
-from dogm_jax.filter.dogm import _FACE_HEADING_MIN_SPEED_MPS, _NEVER_S, FilterState, Particles, StepNoise, block_index, motion_blocks, uses_edge_likelihood, uses_face_heading
+from dogm_jax.filter.dogm import (_FACE_HEADING_MIN_SPEED_MPS, _FACE_TURN_MAX_RAD_PER_S, _FACE_TURN_MIN_COHERENCE, _NEVER_S, FilterState,
+                                  Particles, StepNoise, block_index, motion_blocks, uses_edge_likelihood, uses_edge_turn_gate,
+                                  uses_face_heading, uses_face_turn_rate)
 from dogm_jax.filter.params import FilterParams
 
 f32 = np.float32
@@ -168,6 +170,17 @@ def face_heading_likelihood(vx, vy, face, params: FilterParams):
     return np.where(fast, np.exp(f32(params.face_heading_concentration) * (agreement - coherence)), f32(1)).astype(f32)
 
 
+def face_turn_rate(previous_occupancy, occupancy, dt, params: FilterParams):
+    """``(rate (Hc, Wc) rad/s, valid (Hc, Wc))``: how fast the faces around each block turned (see `dogm.face_turn_rate`)."""
+    before, now = face_orientation(previous_occupancy, params), face_orientation(occupancy, params)
+    real = now[..., 0] * before[..., 0] + now[..., 1] * before[..., 1]
+    imaginary = now[..., 1] * before[..., 0] - now[..., 0] * before[..., 1]
+    rate = (np.arctan2(imaginary, real) / (f32(4) * max(dt, f32(1e-12)))).astype(f32)
+    coherent = (np.hypot(now[..., 0], now[..., 1]) > _FACE_TURN_MIN_COHERENCE) & (np.hypot(before[..., 0], before[..., 1]) > _FACE_TURN_MIN_COHERENCE)
+    valid = coherent & (np.abs(rate) < _FACE_TURN_MAX_RAD_PER_S) & (dt > 0)
+    return np.where(valid, rate, f32(0)), valid
+
+
 def systematic_indices(weights, num_samples, u0):
     """Item j is copied ``count_j`` times, ``count_j = #{k : (k + u0) / n in [c_{j-1}, c_j)}``."""
     cumulative = np.cumsum(np.asarray(weights, f32), dtype=f32)
@@ -271,20 +284,32 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     v_edge, edge_valid, edge_moments = _edge_fit(edge_age, params) if params.edge_velocity else (None, None, None)
 
     # --- local velocity of the persistent particles (informed birth, the edge likelihood's gate) ---
-    sums = np.stack([np.bincount(block, weights=w, minlength=hc * wc) for w in
-                     (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0))], -1)
-    sums = _window(sums.astype(f32).reshape(hc, wc, 3), 1, np.sum)
+    persistent_turn_rate = np.where(alive, turn_rate, 0)
+    columns = (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0),
+               persistent_weight * persistent_turn_rate)
+    sums = np.stack([np.bincount(block, weights=w, minlength=hc * wc) for w in columns], -1)
+    sums = _window(sums.astype(f32).reshape(hc, wc, 4), 1, np.sum)
     near_mass = sums[..., 0]
-    near_velocity = sums[..., 1:] / np.maximum(near_mass, f32(1e-12))[..., None]
+    near_velocity = sums[..., 1:3] / np.maximum(near_mass, f32(1e-12))[..., None]
+    if uses_edge_turn_gate(params):
+        # --- no edge velocity where the particles turn (the edge fits assume translation) ---
+        near_turn_rate = sums[..., 3] / np.maximum(near_mass, f32(1e-12))
+        edge_valid = edge_valid & ~((np.abs(near_turn_rate) > f32(params.edge_turn_gate_rad_per_s)) & (near_mass > params.informed_birth_min_mass))
 
     likelihood = None
+    if uses_face_turn_rate(params):
+        # --- face turn rate: the particles' turn rates tested against the faces' rotation ---
+        rate, rate_valid = face_turn_rate(state.static + state.dynamic, post_static + dynamic_persistent + dynamic_birth, dt, params)
+        error = persistent_turn_rate - rate.reshape(-1)[block]
+        likelihood = np.where(rate_valid.reshape(-1)[block], np.exp(-error * error / (2 * f32(params.face_turn_rate_std_rad_per_s) ** 2)), f32(1))
     if uses_edge_likelihood(params):
         # --- edge likelihood: the persistent particles tested against the edges' normal speeds ---
         gate = _edge_residual(edge_moments, near_velocity[..., 0], near_velocity[..., 1]) < f32(params.edge_likelihood_gate) ** 2
         used = (edge_valid & (gate | (near_mass <= params.informed_birth_min_mass))).reshape(-1)[block]
         pvx, pvy = np.where(alive, vx, 0), np.where(alive, vy, 0)
         q = _edge_residual(edge_moments.reshape(-1, 5)[block], pvx, pvy)
-        likelihood = np.where(used, f32(params.edge_likelihood_floor) + np.exp(-q / (2 * f32(params.edge_likelihood_std) ** 2)), 1)
+        edge_likelihood = np.where(used, f32(params.edge_likelihood_floor) + np.exp(-q / (2 * f32(params.edge_likelihood_std) ** 2)), 1)
+        likelihood = edge_likelihood if likelihood is None else likelihood * edge_likelihood
     if uses_face_heading(params):
         # --- face heading: the persistent particles' headings tested against the faces' orientation ---
         face = face_orientation(m_occ, params).reshape(-1, 2)[block]
