@@ -185,13 +185,16 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
 
 
 # The targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s of observation;
-# >= 90 % of the cells dynamic-dominant after 1 s of it) are asserted where they are met (all
-# but the turning car's error, asserted near what was measured). "Of observation": from the car's
+# >= 90 % of the cells dynamic-dominant after 1 s of it), each car's where it is met (every car
+# here since the face turn rate). "Of observation": from the car's
 # first observed frame (`filter_check.observed_for`): the crossing car beside a moving ego enters
 # at frame 2, the oncoming one at frame 6; the others are seen from the first scan. The error's
 # truth is the body's velocity at each cell (`filter_check`: a turning car's inner side and rear
-# move otherwise than its centre). Measured with the face heading (seeds 0-5, jax 0.10.2; error /
-# per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away 0.15 / 0.32, 1.00;
+# move otherwise than its centre). Measured with the face turn rate (seeds 0-5, jax 0.10.2; error /
+# per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away 0.13 / 0.32, 1.00;
+# toward 0.47 / 0.48, 1.00; turning 0.21 / 0.57, 1.00; crossing beside a moving ego 0.15 / 0.31,
+# 0.97; crossing seen by a static ego 0.13 / 0.31, 1.00; the approach scene's crossing car 0.23 /
+# 0.33, 0.93. With straight particles and the face heading (the filter before it): away 0.15 / 0.32, 1.00;
 # toward 0.44 / 0.45, 1.00; turning 0.64 / 0.82, 1.00; crossing beside a moving ego 0.19 / 0.33,
 # 0.97; crossing seen by a static ego 0.13 / 0.31, 1.00; the approach scene's crossing car 0.27 /
 # 0.38, 0.93. Read from the first scan instead, as before 2026-12-24 (late): toward 0.37 / 0.37;

@@ -11,9 +11,21 @@ from __future__ import annotations
 import numpy as np
 
 from dogm_jax.filter import sensor
-from dogm_jax.filter.dogm import (_FACE_HEADING_MIN_SPEED_MPS, _FACE_TURN_MAX_RAD_PER_S, _FACE_TURN_MIN_COHERENCE, _NEVER_S, FilterState,
-                                  Particles, StepNoise, block_index, motion_blocks, uses_edge_likelihood, uses_edge_turn_gate,
-                                  uses_face_heading, uses_face_turn_rate)
+from dogm_jax.filter.dogm import (
+    _FACE_HEADING_MIN_SPEED_MPS,
+    _FACE_TURN_MAX_RAD_PER_S,
+    _FACE_TURN_MIN_COHERENCE,
+    _NEVER_S,
+    FilterState,
+    Particles,
+    StepNoise,
+    block_index,
+    motion_blocks,
+    uses_edge_likelihood,
+    uses_edge_turn_gate,
+    uses_face_heading,
+    uses_face_turn_rate,
+)
 from dogm_jax.filter.params import FilterParams
 
 f32 = np.float32
