@@ -297,10 +297,11 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
 
     # --- local velocity of the persistent particles (informed birth, the edge likelihood's gate) ---
     persistent_turn_rate = np.where(alive, turn_rate, 0)
-    columns = (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0),
-               persistent_weight * persistent_turn_rate)
+    columns = (persistent_weight, persistent_weight * np.where(alive, vx, 0), persistent_weight * np.where(alive, vy, 0))
+    if uses_edge_turn_gate(params):  # their mean turn rate too, for the gate below
+        columns += (persistent_weight * persistent_turn_rate,)
     sums = np.stack([np.bincount(block, weights=w, minlength=hc * wc) for w in columns], -1)
-    sums = _window(sums.astype(f32).reshape(hc, wc, 4), 1, np.sum)
+    sums = _window(sums.astype(f32).reshape(hc, wc, len(columns)), 1, np.sum)
     near_mass = sums[..., 0]
     near_velocity = sums[..., 1:3] / np.maximum(near_mass, f32(1e-12))[..., None]
     if uses_edge_turn_gate(params):
