@@ -2,6 +2,7 @@
 
     python -m experiments.filter_check [--seeds 0 1 2] [--grids small paper] [--out out/filter_check]
                                        [--turn-rate-noise 0.5] [--face-heading 0] [--face-turn-rate 0]
+                                       [--motion-gate 0]
 
 Runs `dogm_jax.eval.filter_check.check_scene` on the check scenes of `dogm_jax.sim.synthetic`
 (the ego driving toward a wall past a parked car, a pole and an occluder at 5 and 10 m/s; a car
@@ -19,6 +20,7 @@ coordinated-turn particles; 0: they move straight, and the face turn rate does n
 ``--face-heading``: `FilterParams.face_heading_concentration` (the default 6; 0: the filter
 without the face heading). ``--face-turn-rate``: `FilterParams.face_turn_rate_std_rad_per_s` and
 ``edge_turn_gate_rad_per_s`` together (the defaults, 1.5 and 0.15, for anything but 0; 0: both off).
+``--motion-gate``: `FilterParams.vacancy_motion_gate` (the default 1; 0: the filter without it).
 """
 
 from __future__ import annotations
@@ -84,18 +86,21 @@ def main(argv=None):
                    help="FilterParams.face_heading_concentration (default %(default)s; 0: off)")
     p.add_argument("--face-turn-rate", choices=["on", "0"], default="on",
                    help="the face turn rate and the edge velocity's turn gate at their defaults (on) or off (0)")
+    p.add_argument("--motion-gate", type=float, default=defaults.vacancy_motion_gate,
+                   help="FilterParams.vacancy_motion_gate (default %(default)s; 0: off)")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for grid_name in args.grids:
         params = GRIDS[grid_name].replace(turn_rate_noise_rad_per_sqrt_s=args.turn_rate_noise,
-                                          face_heading_concentration=args.face_heading)
+                                          face_heading_concentration=args.face_heading, vacancy_motion_gate=args.motion_gate)
         if args.face_turn_rate == "0":
             params = params.replace(face_turn_rate_std_rad_per_s=0.0, edge_turn_gate_rad_per_s=0.0)
         g = params.grid
         print(f"\n### {grid_name}: {g.rows} x {g.cols} cells at {g.resolution_m} m, {params.num_particles} particles; "
               f"turn-rate noise {args.turn_rate_noise} rad/s/sqrt(s); face heading {args.face_heading}; face turn rate "
-              f"{params.face_turn_rate_std_rad_per_s} rad/s, edge turn gate {params.edge_turn_gate_rad_per_s} rad/s; seeds {args.seeds}; "
+              f"{params.face_turn_rate_std_rad_per_s} rad/s, edge turn gate {params.edge_turn_gate_rad_per_s} rad/s; "
+              f"vacancy motion gate {params.vacancy_motion_gate}; seeds {args.seeds}; "
               f"mean [min, max]\n", flush=True)
         all_results = {name: [check_scene(params, make(), lidar=LIDAR, seed=s) for s in args.seeds] for name, make in SCENES.items()}
         columns = list(summarise(next(iter(all_results.values()))).keys())

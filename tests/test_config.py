@@ -181,6 +181,7 @@ def test_a_config_without_the_vacancy_arrival_gate_keeps_the_digests_of_before_i
         assert "vacancy_arrival_time_s" not in stored and "reveal_guard" not in stored
         assert "face_heading_concentration" not in stored and "turn_rate_noise_rad_per_sqrt_s" not in stored
         assert "face_turn_rate_std_rad_per_s" not in stored and "edge_turn_gate_rad_per_s" not in stored
+        assert "vacancy_motion_gate" not in stored
 
 
 def test_a_config_without_the_face_heading_reads_back_without_it():
@@ -208,6 +209,19 @@ def test_a_config_without_the_face_turn_rate_reads_back_without_it():
     assert config_from_json(stored_on) == on and config_from_json(stored_off) == off
     read_back = config_from_json(stored_off).filter
     assert read_back.face_turn_rate_std_rad_per_s == 0.0 and read_back.edge_turn_gate_rad_per_s == 0.0
+
+
+def test_a_config_without_the_vacancy_motion_gate_reads_back_without_it():
+    """The vacancy's motion gate (on by default) is stored; a stored config without it (every
+    dataset built before it) reads back with it off, and a config with it off stores what it
+    stored before."""
+    from dogm_jax.data.build import BuildConfig, config_from_json
+    on = BuildConfig()
+    off = dataclasses.replace(on, filter=on.filter.replace(vacancy_motion_gate=0.0))
+    stored_on, stored_off = json.loads(on.to_json()), json.loads(off.to_json())
+    assert stored_on["filter"]["vacancy_motion_gate"] == 1.0 and "vacancy_motion_gate" not in stored_off["filter"]
+    assert config_from_json(stored_on) == on and config_from_json(stored_off) == off
+    assert config_from_json(stored_off).filter.vacancy_motion_gate == 0.0
 
 
 def test_a_config_without_the_reveal_guard_reads_back_without_it():

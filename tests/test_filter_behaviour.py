@@ -159,8 +159,8 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
     parked = float(np.nanmin(result.parked_static_share_1s))
     print(f"ego {ego_speed} m/s: static-object cells with D > 0.5, worst frame {worst:.3f}; parked car cells observed "
           f">= 1 s static-dominant {parked:.2f}; free-dominant cells measured occupied {result.free_inside_measured.max():.0f}")
-    # 0.003 / 0.003 measured (0.003 / 0.014 without the reveal guard; 0.043 / 0.026 before the
-    # vacancy check and motion evidence)
+    # 0.007 / 0.003 measured (0.003 / 0.003 without the vacancy's motion gate, 0.003 / 0.014 without
+    # the reveal guard; 0.043 / 0.026 before the vacancy check and motion evidence)
     assert worst < 0.01
     assert parked >= 0.95
     assert result.free_inside_measured.max() == 0
@@ -190,8 +190,13 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
 # first observed frame (`filter_check.observed_for`): the crossing car beside a moving ego enters
 # at frame 2, the oncoming one at frame 6; the others are seen from the first scan. The error's
 # truth is the body's velocity at each cell (`filter_check`: a turning car's inner side and rear
-# move otherwise than its centre). Measured with the face turn rate (seeds 0-5, jax 0.10.2; error /
-# per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away 0.13 / 0.32, 1.00;
+# move otherwise than its centre). Measured with the vacancy's motion gate (seeds 0-5, jax 0.10.2;
+# error / per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away 0.12 / 0.32,
+# 1.00; toward 0.50 (0.498) / 0.51, 1.00; turning 0.21 / 0.56, 1.00; crossing beside a moving ego
+# 0.16 / 0.29, 0.97; crossing seen by a static ego 0.17 / 0.36, 1.00; the approach scene's crossing
+# car 0.31 / 0.42, 1.00 with a 5 m/s ego and 0.24 / 0.51, 1.00 with a 10 m/s one (0.85 dynamic-
+# dominant without the gate; jax 0.12.1: toward 0.41, the approach scenes 0.41 and 0.23). With the
+# face turn rate, before the motion gate: away 0.13 / 0.32, 1.00;
 # toward 0.47 / 0.48, 1.00; turning 0.21 / 0.57, 1.00; crossing beside a moving ego 0.15 / 0.31,
 # 0.97; crossing seen by a static ego 0.13 / 0.31, 1.00; the approach scene's crossing car 0.23 /
 # 0.33, 0.93. With straight particles and the face heading (the filter before it): away 0.15 / 0.32, 1.00;
@@ -212,6 +217,7 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
         ("crossing 7 m/s, ego 5 m/s", synthetic.vehicle_scene("crossing", 7.0, 5.0), 0.9, 0.5, 1.0),
         ("crossing 7 m/s, static ego", synthetic.vehicle_scene("crossing", 7.0, 0.0), 0.9, 0.5, 1.0),
         ("approach 5 m/s: its crossing car", synthetic.approach_scene(5.0, 3.0), 0.9, 0.5, 1.0),
+        ("approach 10 m/s: its crossing car", synthetic.approach_scene(10.0, 3.0), 0.9, 0.5, 1.0),
     ],
 )
 def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s,
@@ -245,15 +251,39 @@ def test_the_vacancy_arrival_gate_keeps_a_sliding_side_face_dynamic(check_params
     evidence alone). Static objects never fill out of free space: the static tests above run
     with it. Measured without the face heading, the filter the gate was made in: with it (the
     default) its particles keep the face's mass moving with the face, and the share is 0.97
-    without the gate, 1.00 with it. (And with straight-moving particles, as then.)"""
+    without the gate, 1.00 with it. (And with straight-moving particles, as then, and without the
+    vacancy's motion gate, made after it, which covers much of the same case by the motion
+    evidence: with it on, 0.90 without the arrival gate and 1.00 with it.)"""
     scene = synthetic.vehicle_scene("crossing", 7.0, 0.0)
-    on_params = check_params.replace(face_heading_concentration=0.0, turn_rate_noise_rad_per_sqrt_s=0.0)
+    on_params = check_params.replace(face_heading_concentration=0.0, turn_rate_noise_rad_per_sqrt_s=0.0, vacancy_motion_gate=0.0)
     off_params = on_params.replace(vacancy_arrival_gate=0.0)
     on, off = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS] for p in (on_params, off_params))
     share_on, share_off = (np.mean([r.moving_dynamic_share[10] for r in rs]) for rs in (on, off))
     print(f"crossing 7 m/s, static ego (seeds {SEEDS}): dynamic-dominant after 1 s {share_on:.2f} with the gate, "
           f"{share_off:.2f} without")
     assert share_on >= share_off + 0.15
+
+
+@pytest.mark.slow
+def test_the_vacancy_motion_gate_keeps_a_side_face_out_of_a_shadow_dynamic(check_params):
+    """Driving at 10 m/s toward the approach scene's wall, the ego sees the crossing car for two
+    scans from the first one, then loses it behind the parked car, and sees it come out of that
+    shadow front first: its near side face comes out of unknown space, with no arrivals. Those
+    cells are born dynamic (motion evidence from the car's front), but once their mass moved on
+    with the car, the vacated mass re-observed occupied returned as static and the face turned
+    static from its rear (the vacancy's arrival gate needs arrivals). The motion gate lets the
+    next part of the car take that mass's place where it was most of the cell's occupancy and
+    there is motion nearby. The car's cells dynamic-dominant after 1 s, seeds 0-5, jax 0.10.2:
+    1.00 with it, 0.85 without; the static objects stay below 1 % D > 0.5 in every frame."""
+    scene = synthetic.approach_scene(10.0, 3.0)
+    on, off = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
+               for p in (check_params, check_params.replace(vacancy_motion_gate=0.0)))
+    share_on, share_off = (np.mean([r.moving_dynamic_share[observed_for(r, 1.0)] for r in rs]) for rs in (on, off))
+    static_on = max(np.nanmax(r.static_dynamic_share[r.static_cells >= 20], initial=0.0) for r in on)
+    print(f"approach scene, ego 10 m/s (seeds {SEEDS}): its crossing car dynamic-dominant after 1 s {share_on:.2f} with "
+          f"the motion gate, {share_off:.2f} without; static-object cells with D > 0.5, worst frame {static_on:.3f}")
+    assert share_on >= share_off + 0.08
+    assert static_on < 0.01
 
 
 def _one_step_with_and_without(scene, on_params, off_params, num_frames=16):

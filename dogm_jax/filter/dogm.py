@@ -17,7 +17,10 @@ the measurement resolves: free where the scan sees free space, static where it s
 vacancy_arrival_time_s)`` of it in a cell that occupancy arrived in out of predicted free space
 ``a`` seconds ago and has not left since (`edge_events`), which is born like occupancy out of
 unknown space: along a car's sliding side face, the next part of the car takes the place of the
-mass that moved on. Particles that leave a cell the scan still measures occupied are
+mass that moved on. A side face that came out of unknown space (a car leaving a shadow) has no
+arrivals; there the share ``vacancy_motion_gate * M * dominance`` of it is born so, with M the
+motion evidence below and ``dominance`` how clearly the mass that left was most of the cell's
+occupancy (`_vacated_dominance`: stray particles leaving a static cell are not). Particles that leave a cell the scan still measures occupied are
 penalised (``vacancy_check``): a shadow edge sweeping a wall, or a roof coming into view as the ego
 drives up, moves like an object to the particles but leaves occupancy behind. Particles that leave
 the grid, or become non-finite, die (weight 0) and are counted.
@@ -512,6 +515,22 @@ def _clear_vacancy(previous_dynamic, arrived, params: FilterParams):
     return jnp.where(previous_dynamic > _TINY, jnp.clip((left_share - t) / (1.0 - t), 0.0, 1.0), 0.0)
 
 
+# The vacated mass's share of a cell's occupancy (vacated + predicted static) over which the
+# vacancy's motion gate opens: the stray particles that leave a static cell are a small share
+# of its occupancy (without the ramp, the approach scene's occluder and parked car, where the
+# ego's passing makes motion evidence, turned 1.1-1.3 % of their cells dynamic on the paper grid);
+# a car's side face that was born dynamic and whose mass moved on leaves most of it.
+_VACATED_DOMINANCE_LOW, _VACATED_DOMINANCE_HIGH = 0.3, 0.7
+
+
+def _vacated_dominance(pred: Prediction):
+    """``(H, W)`` in [0, 1]: how clearly the mass that left a cell was most of its occupancy (0 where
+    the vacated share of vacated + predicted static is below 0.3, 1 above 0.7)."""
+    share = pred.vacated / jnp.maximum(pred.vacated + pred.static, _TINY)
+    low, high = _VACATED_DOMINANCE_LOW, _VACATED_DOMINANCE_HIGH
+    return jnp.clip((share - low) / (high - low), 0.0, 1.0)
+
+
 def update(pred: Prediction, evidence: Evidence, motion, arrival_age, params: FilterParams) -> Posterior:
     """Combine the prediction with the measurement masses (see the module docstring).
 
@@ -529,8 +548,10 @@ def update(pred: Prediction, evidence: Evidence, motion, arrival_age, params: Fi
     # it. Its unknown mass re-observed occupied is that object's, however far the object's front
     # (where the block's motion evidence M is) has gone on: a 4.5 m car's side face covers a cell
     # for 0.6 s at 7 m/s, 1.8 s at 2.5 m/s, and with beta from M alone its rear turned static.
-    gate = params.vacancy_arrival_gate * jnp.exp(-arrival_age / params.vacancy_arrival_time_s)
-    beta = beta0 + (gamma - beta0) * jnp.maximum(blocks_to_cells(motion, params), gate)
+    near_motion = blocks_to_cells(motion, params)
+    gate = jnp.maximum(params.vacancy_arrival_gate * jnp.exp(-arrival_age / params.vacancy_arrival_time_s),
+                       params.vacancy_motion_gate * near_motion * _vacated_dominance(pred))
+    beta = beta0 + (gamma - beta0) * jnp.maximum(near_motion, gate)
     norm = 1.0 / (1.0 - (pred.static + pred.dynamic) * m_free)
     confirmed = (1.0 - m_free) * norm  # what happens to S and D masses
     new_occupancy = m_occ * norm
@@ -540,6 +561,8 @@ def update(pred: Prediction, evidence: Evidence, motion, arrival_age, params: Fi
     # stays occupied while its dynamic mass moves on, and returning that as static turned the
     # face static from its rear. That share is new occupancy out of unknown space, born dynamic
     # in share beta. A static object's cells never fill out of free space (`edge_events`).
+    # The motion gate does the same for a side face revealed out of unknown space (a car coming
+    # out of a shadow: no arrivals), where its cell was mostly dynamic and there is motion nearby.
     vacated = pred.vacated * (1.0 - gate)
     fresh_unknown = pred.unknown - vacated
     new_dynamic = (beta * fresh_unknown + gamma * pred.free) * new_occupancy

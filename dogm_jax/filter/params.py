@@ -100,6 +100,13 @@ class FilterParams:
         with the gate but without it (the gate's first version, 2026-12-23, whose time constant
         was ``motion_memory_s`` = 1 s and whose beta came from the motion evidence alone) reads
         back with 1 s; without the gate it is not stored.
+      vacancy_motion_gate: in [0, 1]; the same for a cell without arrivals (a car's side face
+        that came out of a shadow, out of unknown space): the share of its vacated mass
+        re-observed occupied that is born like new occupancy out of unknown space is at least
+        this times the motion evidence M near it times how clearly the vacated mass was most of
+        the cell's occupancy (`dogm._vacated_dominance`: 0 below 30 % of vacated + predicted
+        static, 1 above 70 %; the stray particles that leave a static cell are a small share).
+        0: the filter before it (a stored config without the field reads back so).
       birth_probability: p_B of the particle DOGM (Nuss et al.): the share of new dynamic mass
         that persistent particles in a cell leave to newborn ones, in (0, 1).
 
@@ -181,6 +188,7 @@ class FilterParams:
     vacancy_threshold: float = 0.5
     vacancy_arrival_gate: float = 1.0
     vacancy_arrival_time_s: float = 3.0
+    vacancy_motion_gate: float = 1.0
     birth_probability: float = 0.02
     edge_velocity: bool = True
     edge_event_mass: float = 0.3
@@ -210,7 +218,7 @@ class FilterParams:
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
             "reveal_guard": flag(),
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
-            "vacancy_arrival_gate": fraction, "vacancy_arrival_time_s": positive,
+            "vacancy_arrival_gate": fraction, "vacancy_arrival_time_s": positive, "vacancy_motion_gate": fraction,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
             "edge_min_fit": number(0, 1, hi_open=True), "edge_max_residual": non_negative, "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
@@ -244,11 +252,11 @@ TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate,
-# the reveal guard, the face heading or the face turn rate without them (see `read_stored_fields` for the edge likelihood, the edge
+# the reveal guard, the face heading, the face turn rate or the vacancy's motion gate without them (see `read_stored_fields` for the edge likelihood, the edge
 # velocity's residual test and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
                        "reveal_guard": False, "face_heading_concentration": 0.0, "face_turn_rate_std_rad_per_s": 0.0,
-                       "edge_turn_gate_rad_per_s": 0.0}
+                       "edge_turn_gate_rad_per_s": 0.0, "vacancy_motion_gate": 0.0}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -275,7 +283,7 @@ def stored_fields(fields: dict) -> dict:
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
     before it, whose time constant is then left out too; no reveal guard; no face heading; no face
-    turn rate), a zero
+    turn rate; no motion gate), a zero
     ``edge_max_residual`` and, with a zero ``edge_likelihood_std``, the edge likelihood's
     fields, so a dataset or a run of the filter without them has the config (and the digests)
     of one from before they existed.

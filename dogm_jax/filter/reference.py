@@ -278,8 +278,12 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     beta0, gamma = f32(params.unknown_birth_dynamic_fraction), f32(params.appearance_dynamic_fraction)
     # The arrival gate: occupancy arrived out of predicted free space and has not left since.
     arrival_age = np.where(state.edge_age[0] < state.edge_age[1], state.edge_age[0] + dt, f32(_NEVER_S))  # before this scan's events
-    gate = f32(params.vacancy_arrival_gate) * np.exp(-arrival_age / f32(params.vacancy_arrival_time_s))
-    beta = beta0 + (gamma - beta0) * np.maximum(np.repeat(np.repeat(motion, b, 0), b, 1)[: grid.rows, : grid.cols], gate)
+    near_motion = np.repeat(np.repeat(motion, b, 0), b, 1)[: grid.rows, : grid.cols]
+    # The motion gate: a side face out of unknown space whose mass (most of the cell's) moved on.
+    dominance = np.clip((vacated / np.maximum(vacated + static, f32(1e-12)) - f32(0.3)) / f32(0.4), 0, 1)
+    gate = np.maximum(f32(params.vacancy_arrival_gate) * np.exp(-arrival_age / f32(params.vacancy_arrival_time_s)),
+                      f32(params.vacancy_motion_gate) * near_motion * dominance)
+    beta = beta0 + (gamma - beta0) * np.maximum(near_motion, gate)
     norm = 1 / (1 - (static + dynamic) * m_free)
     confirmed = (1 - m_free) * norm
     new_occupancy = m_occ * norm
