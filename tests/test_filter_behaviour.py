@@ -479,7 +479,8 @@ def test_the_face_heading_moves_velocities_inside_cells_and_tracks_a_turning_car
     """One step with and without the face heading from the same state and random numbers: the
     grids and event ages are equal (it only reweights particles inside their cells). Over seeds
     0-5 the turning car's error after 2 s is far below the straight particles' lag without it
-    (1.54 m/s against the body's velocity: the occupancy confirms every heading that keeps a particle on the car's body,
+    (1.54 m/s against the body's velocity, 1.57 with the vacancy's motion gate: the occupancy
+    confirms every heading that keeps a particle on the car's body,
     and nothing else measured the heading). With straight-moving particles, the filter it was
     made in (the face turn rate needs turning ones)."""
     scene = synthetic.vehicle_scene("turning", 7.0, 0.0)
