@@ -99,8 +99,8 @@ Dempster-Shafer combination and the multiplicative particle reweighting follow N
 who classify static/dynamic afterwards from the particles' velocities instead; that velocity
 test cannot tell a shadow edge from a car (both move consistently), so the split here is decided
 by conflict with observed free space, as in the evidential grids of Steyer et al. (2018), where
-only cells seen free before count as evidence of motion. The vacancy check and the motion
-neighbourhood are this implementation's own; so is the edge velocity, which borrows the
+only cells seen free before count as evidence of motion. The vacancy check, the vacancy's
+arrival and motion gates and the motion neighbourhood are this implementation's own; so is the edge velocity, which borrows the
 time-surface flow of event cameras (Benosman et al. 2014, local plane fits of event times) and
 gives the births, and through the edge likelihood the persistent particles, the kind of velocity
 information that a radar's Doppler gives the particle DOGM of Nuss et al. (2018) with such a
