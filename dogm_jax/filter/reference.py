@@ -16,6 +16,8 @@ from dogm_jax.filter.dogm import (
     _FACE_TURN_MAX_RAD_PER_S,
     _FACE_TURN_MIN_COHERENCE,
     _NEVER_S,
+    _VACATED_DOMINANCE_HIGH,
+    _VACATED_DOMINANCE_LOW,
     FilterState,
     Particles,
     StepNoise,
@@ -280,7 +282,8 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
     arrival_age = np.where(state.edge_age[0] < state.edge_age[1], state.edge_age[0] + dt, f32(_NEVER_S))  # before this scan's events
     near_motion = np.repeat(np.repeat(motion, b, 0), b, 1)[: grid.rows, : grid.cols]
     # The motion gate: a side face out of unknown space whose mass (most of the cell's) moved on.
-    dominance = np.clip((vacated / np.maximum(vacated + static, f32(1e-12)) - f32(0.3)) / f32(0.4), 0, 1)
+    low, width = f32(_VACATED_DOMINANCE_LOW), f32(_VACATED_DOMINANCE_HIGH - _VACATED_DOMINANCE_LOW)
+    dominance = np.clip((vacated / np.maximum(vacated + static, f32(1e-12)) - low) / width, 0, 1)
     gate = np.maximum(f32(params.vacancy_arrival_gate) * np.exp(-arrival_age / f32(params.vacancy_arrival_time_s)),
                       f32(params.vacancy_motion_gate) * near_motion * dominance)
     beta = beta0 + (gamma - beta0) * np.maximum(near_motion, gate)
