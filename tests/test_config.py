@@ -182,6 +182,7 @@ def test_a_config_without_the_vacancy_arrival_gate_keeps_the_digests_of_before_i
         assert "face_heading_concentration" not in stored and "turn_rate_noise_rad_per_sqrt_s" not in stored
         assert "face_turn_rate_std_rad_per_s" not in stored and "edge_turn_gate_rad_per_s" not in stored
         assert "vacancy_motion_gate" not in stored
+        assert "static_surface_guard" not in stored and "unseen_guard" not in stored
 
 
 def test_a_config_without_the_face_heading_reads_back_without_it():
@@ -224,16 +225,18 @@ def test_a_config_without_the_vacancy_motion_gate_reads_back_without_it():
     assert config_from_json(stored_off).filter.vacancy_motion_gate == 0.0
 
 
-def test_a_config_without_the_reveal_guard_reads_back_without_it():
-    """The reveal guard (on by default) is stored; a stored config without it (every dataset built
-    before it) reads back with it off, and a config with it off stores what it stored before."""
+@pytest.mark.parametrize("guard", ["reveal_guard", "static_surface_guard", "unseen_guard"])
+def test_a_config_without_a_motion_evidence_guard_reads_back_without_it(guard):
+    """The motion evidence's guards (the reveal guard, the static surface guard and the unseen
+    guard, on by default) are stored; a stored config without one (every dataset built before it)
+    reads back with it off, and a config with it off stores what it stored before."""
     from dogm_jax.data.build import BuildConfig, config_from_json
     on = BuildConfig()
-    off = dataclasses.replace(on, filter=on.filter.replace(reveal_guard=False))
+    off = dataclasses.replace(on, filter=on.filter.replace(**{guard: False}))
     stored_on, stored_off = json.loads(on.to_json()), json.loads(off.to_json())
-    assert stored_on["filter"]["reveal_guard"] is True and "reveal_guard" not in stored_off["filter"]
+    assert stored_on["filter"][guard] is True and guard not in stored_off["filter"]
     assert config_from_json(stored_on) == on and config_from_json(stored_off) == off
-    assert config_from_json(stored_off).filter.reveal_guard is False
+    assert getattr(config_from_json(stored_off).filter, guard) is False
 
 
 def test_a_config_without_the_edge_velocitys_residual_test_reads_back_without_it():

@@ -151,7 +151,7 @@ def check_params():
     return FilterParams(grid=CHECK_GRID, num_particles=2**16, num_birth_particles=2**13, num_azimuth_bins=720, max_range_m=60.0)
 
 
-@pytest.mark.parametrize("ego_speed", [5.0, 10.0])
+@pytest.mark.parametrize("ego_speed", [5.0, 10.0, 15.0])
 def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params, ego_speed):
     result = check_scene(check_params, synthetic.approach_scene(ego_speed, 3.0), lidar=CHECK_LIDAR, seed=0)
     counted = result.static_cells >= 20
@@ -159,8 +159,10 @@ def test_static_objects_stay_static_while_the_ego_drives_past_them(check_params,
     parked = float(np.nanmin(result.parked_static_share_1s))
     print(f"ego {ego_speed} m/s: static-object cells with D > 0.5, worst frame {worst:.3f}; parked car cells observed "
           f">= 1 s static-dominant {parked:.2f}; free-dominant cells measured occupied {result.free_inside_measured.max():.0f}")
-    # 0.007 / 0.003 measured (0.003 / 0.003 without the vacancy's motion gate, 0.003 / 0.014 without
-    # the reveal guard; 0.043 / 0.026 before the vacancy check and motion evidence)
+    # 0.000 / 0.000 / 0.000 measured at 5 / 10 / 15 m/s (0.007 / 0.003 / 0.038, the parked car
+    # 0.95 static-dominant at 15 m/s, without the static surface and unseen guards; 0.003 / 0.003
+    # without the vacancy's motion gate too, 0.003 / 0.014 without the reveal guard as well;
+    # 0.043 / 0.026 before the vacancy check and motion evidence)
     assert worst < 0.01
     assert parked >= 0.95
     assert result.free_inside_measured.max() == 0
@@ -182,6 +184,28 @@ def test_a_surface_revealed_beside_cells_just_seen_free_stays_static(check_param
     print(f"approach scene, ego 10 m/s: static-object cells with D > 0.5, worst frame {worst[True]:.3f} with the reveal "
           f"guard, {worst[False]:.3f} without")
     assert worst[True] < 0.01 <= worst[False]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("guard, seeds", [("unseen_guard", (0, 1, 2)), ("static_surface_guard", (0, 3, 5))])
+def test_the_motion_evidence_guards_keep_a_parked_car_passed_at_15_mps_static(check_params, guard, seeds):
+    """A 15 m/s ego passing the approach scene's parked car at 2.5 m makes one stray conflicting
+    cell beside it: the cell behind its rear face seen free past the corner once the face turned
+    out of sight (frame 19; `dogm.departure_cells`), or, on some seeds, the cell beside its side
+    face at the front corner, which the face's returns reach by turns, seen occupied again
+    (frame 21-22; `dogm.arrival_cells`). Either saturates the block's motion evidence, and the
+    car's roof, coming into view out of unknown space beside it, is born dynamic. Worst frame's
+    static-object cells with D > 0.5 (small grid, jax 0.10.2): 0.000 on every seed with both
+    guards; without the unseen guard 0.024 / 0.028 / 0.032 (seeds 0-2), without the static
+    surface guard 0.015 / 0.020 / 0.022 (seeds 0, 3, 5), without both 0.028-0.038."""
+    scene = synthetic.approach_scene(15.0, 3.0)
+    worst = {}
+    for on in (True, False):
+        results = [check_scene(check_params.replace(**{guard: on}), scene, lidar=CHECK_LIDAR, seed=seed) for seed in seeds]
+        worst[on] = [float(np.nanmax(r.static_dynamic_share[r.static_cells >= 20], initial=0.0)) for r in results]
+    print(f"approach scene, ego 15 m/s (seeds {seeds}): static-object cells with D > 0.5, worst frame {worst[True]} with "
+          f"the {guard}, {worst[False]} without")
+    assert max(worst[True]) < 0.01 <= min(worst[False])
 
 
 # The issue's targets (speed error < 0.5 m/s and per cell < 1 m/s after 2 s of observation;

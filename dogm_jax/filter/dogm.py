@@ -41,7 +41,9 @@ does) and ``beta = beta_0 + (gamma - beta_0) max(M, A)``: occupancy out of unkno
 static (``beta_0 = unknown_birth_dynamic_fraction``) unless there is *motion evidence* M near the
 cell: conflict between prediction and measurement (``S_p m_F + F_p m_O``, an object left or
 arrived; arrivals only in cells with a return, and not beside a surface that the scan reveals
-out of unknown space, `arrival_cells`) within ``motion_radius_m``, lately (`motion_evidence`).
+out of unknown space or sees again as static, `arrival_cells`; departures only away from returns
+and from static occupancy the scan did not see, `departure_cells`) within ``motion_radius_m``,
+lately (`motion_evidence`).
 The inside of a receding car, seen as its rear face moves on, is born dynamic that way; a static
 object never produces such conflict, whatever the ego does, so its newly seen parts are born
 static. The four still sum to 1.
@@ -100,7 +102,8 @@ who classify static/dynamic afterwards from the particles' velocities instead; t
 test cannot tell a shadow edge from a car (both move consistently), so the split here is decided
 by conflict with observed free space, as in the evidential grids of Steyer et al. (2018), where
 only cells seen free before count as evidence of motion. The vacancy check, the vacancy's
-arrival and motion gates and the motion neighbourhood are this implementation's own; so is the edge velocity, which borrows the
+arrival and motion gates, the motion neighbourhood and its guards (`arrival_cells`,
+`departure_cells`) are this implementation's own; so is the edge velocity, which borrows the
 time-surface flow of event cameras (Benosman et al. 2014, local plane fits of event times) and
 gives the births, and through the edge likelihood the persistent particles, the kind of velocity
 information that a radar's Doppler gives the particle DOGM of Nuss et al. (2018) with such a
@@ -472,12 +475,52 @@ def arrival_cells(hit, pred: Prediction, params: FilterParams):
     the scan before; where its particles predict dynamic mass next to a revealed cell, that cell
     may be its next part, so the guard leaves those arrivals alone. A car coming out of a shadow,
     before any particle knows it, loses the arrivals beside its revealed parts.
+
+    With ``static_surface_guard``, not those within one cell of a static surface this scan sees
+    again (a return where static occupancy was predicted, ``S_p > 0.5``, and no dynamic mass
+    within a cell): a face that lies near a cell boundary puts its returns on both sides of it
+    by turns, so the cell beside it is seen free and occupied by turns. Followed through the
+    scans (small grid, the approach scene with a 15 m/s ego, seeds 0, 3 and 5): the ego passing
+    the parked car at 2.5 m saw such a cell beside its side face, at its front corner, occupied
+    again (F_p 0.46), the block's motion evidence saturated, and the car's roof, coming into view
+    out of unknown space, was born dynamic (1.5-2.2 % of the static-object cells D > 0.5). A
+    vehicle that starts to move from rest (born static) loses the arrivals in the row of cells
+    beside its old front, not those further on (a car at 5 m/s moves 2.5 cells of 0.2 m per
+    scan), and its arrivals are born dynamic (share gamma) whatever the motion evidence.
     """
-    if not params.reveal_guard:
-        return hit
+    guards = []
     no_dynamic_near = neighbourhood_min(-pred.dynamic) > -0.1
-    revealed = hit & (pred.unknown > 0.5) & no_dynamic_near
-    return hit & ~_within_one_cell(revealed)
+    if params.reveal_guard:
+        guards.append(hit & (pred.unknown > 0.5) & no_dynamic_near)
+    if params.static_surface_guard:
+        guards.append(hit & (pred.static > 0.5) & no_dynamic_near)
+    if not guards:
+        return hit
+    return hit & ~_within_one_cell(functools.reduce(jnp.logical_or, guards))
+
+
+def departure_cells(hit_nearby, evidence: Evidence, pred: Prediction, params: FilterParams):
+    """``(H, W)`` bool: the cells whose departure (free space measured where occupancy was
+    predicted) can count as motion evidence: no return within a cell (``hit_nearby``: an object
+    seen from a changing angle has its edge cells called free now and then, while it is still
+    there beside them; a vehicle that left is a cell or more away by now).
+
+    With ``unseen_guard``, not within one cell of static occupancy (``S_p > 0.5``) that this scan
+    did not see (``m_O + m_F < 0.5``) either: passing a parked car, the ego sees its rear face
+    turn edge-on and then away, out of sight, while a beam past its corner sees the cell behind
+    the face free, a cell that the face's returns had spread into before (S_p 0.54). Followed
+    through the scans (small grid, the approach scene with a 15 m/s ego, seeds 0-5): that one
+    cell saturated the motion evidence, the car's roof, coming into view out of unknown space
+    next to it, was born dynamic, and 2.8-3.8 % of the static-object cells were D > 0.5 (the
+    parked car 92-95 % static-dominant). A vehicle that left its cells is seen gone from them;
+    what the guard leaves out of its departures is the row beside its own unseen (occluded)
+    cells, where it was born static.
+    """
+    counted = ~hit_nearby
+    if params.unseen_guard:
+        unseen_static = (pred.static > 0.5) & (evidence.occupied + evidence.free < 0.5)
+        counted = counted & ~_within_one_cell(unseen_static)
+    return counted
 
 
 def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, params: FilterParams):
@@ -492,15 +535,13 @@ def motion_evidence(previous_motion, pred: Prediction, evidence: Evidence, dt, p
     block's neighbourhood (the cells a vehicle's new surface occupies lie near the cells it left or
     entered), above ``motion_conflict_low`` (weaker conflict is the noise of object edges),
     saturates at ``motion_conflict_high`` and is remembered with time constant ``motion_memory_s``.
+    Departures count in `departure_cells` only.
     """
     # Arrivals count only in cells with a return in them (occupied mass at its maximum): the
     # range spread of the evidence reaches a cell or so beyond an object's face, where free
     # evidence from the neighbouring beams flickers with it.
-    # Departures count only where no return is within a cell: an object seen from a changing
-    # angle (the ego driving past it) has its edge cells called free now and then, while the
-    # object is still there beside them; a vehicle that left is a cell or more away by now.
     hit, hit_nearby = returns(evidence, params)
-    conflict = (jnp.where(hit_nearby, 0.0, pred.static * evidence.free)
+    conflict = (jnp.where(departure_cells(hit_nearby, evidence, pred, params), pred.static * evidence.free, 0.0)
                 + jnp.where(arrival_cells(hit, pred, params), pred.free * evidence.occupied, 0.0))
     near = _neighbourhood(_block_max(conflict, params), jax.lax.max, -jnp.inf)
     low, high = params.motion_conflict_low, params.motion_conflict_high

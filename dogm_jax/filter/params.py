@@ -19,7 +19,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
-                  "reveal_guard", "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std",
+                  "reveal_guard", "static_surface_guard", "unseen_guard", "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std",
                   "face_heading_concentration", "face_turn_rate_std_rad_per_s", "edge_turn_gate_rad_per_s")
 
 
@@ -82,6 +82,15 @@ class FilterParams:
         default; `dogm.arrival_cells`): such a surface's first returns spread a cell beyond it,
         into cells just seen free. False: the filter before it (a stored config without the
         field reads back so).
+      static_surface_guard (static): the same beside a static surface this scan sees again
+        (a return where ``S_p > 0.5``, away from predicted dynamic mass; `dogm.arrival_cells`):
+        a face near a cell boundary puts its returns on both sides of it by turns (True, the
+        default; False: the filter before it, as a stored config without the field reads back).
+      unseen_guard (static): departures within one cell of static occupancy (``S_p > 0.5``) that
+        this scan did not see are no motion evidence (`dogm.departure_cells`): a static face
+        that turned edge-on and out of sight as the ego passed leaves the cell its returns had
+        spread into seen free past its corner (True, the default; False: the filter before it,
+        as a stored config without the field reads back).
       vacancy_check: in [0, 1]; particles that leave a cell the scan still measures occupied lose
         this share of the weight the contradiction accounts for (1: all of it).
       vacancy_threshold: in [0, 1); a cell counts as vacated only where more than this share of
@@ -183,6 +192,8 @@ class FilterParams:
     motion_conflict_high: float = 0.5
     motion_memory_s: float = 1.0
     reveal_guard: bool = True
+    static_surface_guard: bool = True
+    unseen_guard: bool = True
     appearance_dynamic_fraction: float = 0.9
     vacancy_check: float = 1.0
     vacancy_threshold: float = 0.5
@@ -216,7 +227,7 @@ class FilterParams:
             "position_noise_m_per_sqrt_s": non_negative, "turn_rate_noise_rad_per_sqrt_s": non_negative, "birth_velocity_std_mps": non_negative, "max_speed_mps": positive,
             "informed_birth_std_mps": non_negative, "informed_birth_min_mass": non_negative,
             "unknown_birth_dynamic_fraction": fraction, "motion_radius_m": non_negative, "motion_conflict_low": fraction, "motion_conflict_high": mass, "motion_memory_s": positive,
-            "reveal_guard": flag(),
+            "reveal_guard": flag(), "static_surface_guard": flag(), "unseen_guard": flag(),
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
             "vacancy_arrival_gate": fraction, "vacancy_arrival_time_s": positive, "vacancy_motion_gate": fraction,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
@@ -252,11 +263,13 @@ TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate,
-# the reveal guard, the face heading, the face turn rate or the vacancy's motion gate without them (see `read_stored_fields` for the edge likelihood, the edge
-# velocity's residual test and the gate's time constant).
+# the reveal guard, the face heading, the face turn rate, the vacancy's motion gate or the static
+# surface and unseen guards without them (see `read_stored_fields` for the edge likelihood, the
+# edge velocity's residual test and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
                        "reveal_guard": False, "face_heading_concentration": 0.0, "face_turn_rate_std_rad_per_s": 0.0,
-                       "edge_turn_gate_rad_per_s": 0.0, "vacancy_motion_gate": 0.0}
+                       "edge_turn_gate_rad_per_s": 0.0, "vacancy_motion_gate": 0.0,
+                       "static_surface_guard": False, "unseen_guard": False}
 
 
 def read_stored_fields(fields: dict) -> dict:
