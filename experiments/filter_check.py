@@ -5,7 +5,7 @@
                                        [--motion-gate 0]
 
 Runs `dogm_jax.eval.filter_check.check_scene` on the check scenes of `dogm_jax.sim.synthetic`
-(the ego driving toward a wall past a parked car, a pole and an occluder at 5 and 10 m/s; a car
+(the ego driving toward a wall past a parked car, a pole and an occluder at 5, 10 and 15 m/s; a car
 crossing, receding, oncoming and turning) and prints one Markdown table per grid: per scene the
 worst-frame share of static-object cells with D > 0.5, the parked-car cells observed for 1 s that
 are static-dominant, the moving car's dynamic-dominant share after 1 s of observation, its mean
@@ -49,6 +49,7 @@ GRIDS = {
 SCENES = {
     "ego 5 m/s toward a wall, past parked car / pole / occluder; car crossing 7 m/s": lambda: synthetic.approach_scene(5.0, 3.0),
     "same, ego 10 m/s": lambda: synthetic.approach_scene(10.0, 3.0),
+    "same, ego 15 m/s (static objects only: the crossing car is beyond the grid)": lambda: synthetic.approach_scene(15.0, 3.0),
     "crossing 7 m/s, static ego": lambda: synthetic.vehicle_scene("crossing", 7.0, 0.0),
     "crossing 7 m/s, ego 5 m/s": lambda: synthetic.vehicle_scene("crossing", 7.0, 5.0),
     "receding 8 m/s, static ego": lambda: synthetic.vehicle_scene("away", 8.0, 0.0),
@@ -59,18 +60,25 @@ SCENES = {
 MIN_STATIC_CELLS = 20  # frames with fewer observed static-object cells are not counted
 
 
+def _when_observed(result, values, seconds: float) -> float:
+    """``values`` at `observed_for` ``seconds``; NaN where the scene's moving car is never observed
+    (a check of the static objects only)."""
+    return values[observed_for(result, seconds)] if np.any(result.moving_cells > 0) else np.nan
+
+
 def summarise(results) -> dict[str, tuple[float, float, float]]:
-    """Per figure: (mean, min, max) over the seeds' results."""
+    """Per figure: (mean, min, max) over the seeds' results (NaN for a figure no seed has)."""
     rows = {
         "static D>0.5 (worst frame)": [np.nanmax(np.where(r.static_cells >= MIN_STATIC_CELLS, r.static_dynamic_share, np.nan), initial=0.0)
                                        for r in results],
         "parked S>=D after 1 s": [np.nanmin(r.parked_static_share_1s) for r in results],
-        "moving D>S after 1 s observed": [r.moving_dynamic_share[observed_for(r, 1.0)] for r in results],
-        "speed error after 2 s observed": [r.mean_velocity_error[observed_for(r, 2.0)] for r in results],
-        "per-cell error after 2 s observed": [r.cell_velocity_error[observed_for(r, 2.0)] for r in results],
-        "spread after 2 s observed": [r.velocity_spread[observed_for(r, 2.0)] for r in results],
+        "moving D>S after 1 s observed": [_when_observed(r, r.moving_dynamic_share, 1.0) for r in results],
+        "speed error after 2 s observed": [_when_observed(r, r.mean_velocity_error, 2.0) for r in results],
+        "per-cell error after 2 s observed": [_when_observed(r, r.cell_velocity_error, 2.0) for r in results],
+        "spread after 2 s observed": [_when_observed(r, r.velocity_spread, 2.0) for r in results],
     }
-    return {k: (float(np.nanmean(v)), float(np.nanmin(v)), float(np.nanmax(v))) for k, v in rows.items()}
+    return {k: (float(np.nanmean(v)), float(np.nanmin(v)), float(np.nanmax(v))) if np.any(np.isfinite(v)) else (np.nan,) * 3
+            for k, v in rows.items()}
 
 
 def main(argv=None):

@@ -213,3 +213,37 @@ def test_a_trained_marker_counts_only_for_its_budget_reached(status, step, finis
     t = TrainConfig(epochs=None, max_steps=3)
     assert common.finished_budget({"status": status, "step": step, "max_steps": 3}, t) is finished
     assert common.finished_budget({"status": "step budget reached", "step": 2, "max_steps": 2}, t) is False  # a smaller budget
+
+
+def test_the_filter_check_summarises_a_scene_without_an_observed_moving_car():
+    """`experiments.filter_check.summarise`: the moving car's figures are NaN where no seed observed
+    it (the approach scene at 15 m/s, whose crossing car is beyond the grid), the static objects'
+    are the worst frame over the frames with enough static cells, and a car observed from frame 2
+    is read 10 and 20 frames later."""
+    from dogm_jax.eval.filter_check import FrameCheck
+    from experiments.filter_check import summarise
+    frames = 30
+    flat = lambda value: np.full(frames, value, np.float64)
+    static_share = flat(0.002)
+    static_share[5] = 0.04  # counted
+    static_cells = flat(50.0)
+    static_cells[6] = 3.0  # too few static cells: not counted
+    static_share[6] = 0.5
+    common_fields = dict(static_cells=static_cells, static_dynamic_share=static_share, static_dominant_share=flat(0.99),
+                         parked_static_share_1s=flat(0.97), free_inside_measured=flat(0.0))
+    unseen = FrameCheck(**common_fields, moving_cells=flat(0.0), moving_dynamic_share=flat(np.nan), speed=flat(np.nan),
+                        true_speed=flat(np.nan), mean_velocity_error=flat(np.nan), cell_velocity_error=flat(np.nan),
+                        velocity_spread=flat(np.nan))
+    figures = summarise([unseen, unseen])
+    assert figures["static D>0.5 (worst frame)"] == pytest.approx((0.04, 0.04, 0.04))
+    assert figures["parked S>=D after 1 s"] == pytest.approx((0.97, 0.97, 0.97))
+    assert all(np.isnan(figures[k]).all() for k in ("moving D>S after 1 s observed", "speed error after 2 s observed",
+                                                    "per-cell error after 2 s observed", "spread after 2 s observed"))
+    moving_cells = flat(30.0)
+    moving_cells[:2] = 0.0
+    error = np.arange(frames, dtype=np.float64)
+    seen = unseen._replace(moving_cells=moving_cells, moving_dynamic_share=error / 100, mean_velocity_error=error,
+                           cell_velocity_error=error, velocity_spread=error)
+    figures = summarise([seen, unseen])
+    assert figures["moving D>S after 1 s observed"] == pytest.approx((0.12, 0.12, 0.12))
+    assert figures["speed error after 2 s observed"] == pytest.approx((22.0, 22.0, 22.0))

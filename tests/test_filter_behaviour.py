@@ -214,8 +214,13 @@ def test_the_motion_evidence_guards_keep_a_parked_car_passed_at_15_mps_static(ch
 # first observed frame (`filter_check.observed_for`): the crossing car beside a moving ego enters
 # at frame 2, the oncoming one at frame 6; the others are seen from the first scan. The error's
 # truth is the body's velocity at each cell (`filter_check`: a turning car's inner side and rear
-# move otherwise than its centre). Measured with the vacancy's motion gate (seeds 0-5, jax 0.10.2;
-# error / per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away 0.12 / 0.32,
+# move otherwise than its centre). Measured with the motion evidence's static surface and unseen
+# guards (seeds 0-5, jax 0.10.2; error / per-cell error after 2 s in m/s, dynamic-dominant share
+# after 1 s): away 0.12 / 0.32, 1.00; toward 0.48 / 0.49, 1.00; turning 0.21 / 0.56, 1.00;
+# crossing beside a moving ego 0.15 / 0.28, 0.97; crossing seen by a static ego 0.17 / 0.36, 1.00;
+# the approach scene's crossing car 0.38 / 0.51, 1.00 with a 5 m/s ego (seeds 6-11: 0.30, 0.26
+# without the guards) and 0.15 / 0.53, 1.00 with a 10 m/s one. Before the guards, with the
+# vacancy's motion gate (the same figures): away 0.12 / 0.32,
 # 1.00; toward 0.50 (0.498) / 0.51, 1.00; turning 0.21 / 0.56, 1.00; crossing beside a moving ego
 # 0.16 / 0.29, 0.97; crossing seen by a static ego 0.17 / 0.36, 1.00; the approach scene's crossing
 # car 0.31 / 0.42, 1.00 with a 5 m/s ego and 0.24 / 0.51, 1.00 with a 10 m/s one (0.85 dynamic-
