@@ -303,7 +303,8 @@ def test_the_vacancy_motion_gate_keeps_a_side_face_out_of_a_shadow_dynamic(check
     static from its rear (the vacancy's arrival gate needs arrivals). The motion gate lets the
     next part of the car take that mass's place where it was most of the cell's occupancy and
     there is motion nearby. The car's cells dynamic-dominant after 1 s, seeds 0-5, jax 0.10.2:
-    1.00 with it, 0.85 without; the static objects stay below 1 % D > 0.5 in every frame."""
+    1.00 with it, 0.85 without (0.86 with the static surface and unseen guards); the static
+    objects stay below 1 % D > 0.5 in every frame."""
     scene = synthetic.approach_scene(10.0, 3.0)
     on, off = ([check_scene(p, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
                for p in (check_params, check_params.replace(vacancy_motion_gate=0.0)))
