@@ -100,6 +100,11 @@ def _window(values, radius, reduce):
     return reduce(windows, axis=(-2, -1)).astype(values.dtype)
 
 
+def _within_one_cell(mask):
+    """``(H, W)`` bool: cells with a True cell of ``mask`` in their 3 x 3 neighbourhood (`dogm._within_one_cell`)."""
+    return _window(mask.astype(f32), 1, np.max) > 0.5
+
+
 def _block_sum(values, params: FilterParams):
     """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block."""
     b, hc, wc = motion_blocks(params)
@@ -258,18 +263,18 @@ def step_with_noise(state: FilterState, points, mask, sensor_pose, dt, params: F
 
     # --- motion evidence ---
     hit = m_occ >= f32(params.occupied_mass)
-    hit_nearby = _window(hit.astype(f32), 1, np.max) > 0.5
+    hit_nearby = _within_one_cell(hit)
     no_dynamic_near = _window(dynamic, 1, np.max) < f32(0.1)
     guarded = np.zeros(grid.shape, bool)  # arrivals beside these surfaces are no motion evidence
     if params.reveal_guard:  # revealed by this scan out of unknown space, away from dynamic mass
         guarded |= hit & (unknown > f32(0.5)) & no_dynamic_near
     if params.static_surface_guard:  # a static surface seen again, away from dynamic mass
         guarded |= hit & (static > f32(0.5)) & no_dynamic_near
-    arrival = hit & ~(_window(guarded.astype(f32), 1, np.max) > 0.5)
+    arrival = hit & ~_within_one_cell(guarded)
     departure = ~hit_nearby
     if params.unseen_guard:  # not beside static occupancy this scan did not see
         unseen_static = (static > f32(0.5)) & (m_occ + m_free < f32(0.5))
-        departure &= ~(_window(unseen_static.astype(f32), 1, np.max) > 0.5)
+        departure &= ~_within_one_cell(unseen_static)
     conflict = np.where(departure, static * m_free, f32(0)) + np.where(arrival, free * m_occ, f32(0))
     low, high = f32(params.motion_conflict_low), f32(params.motion_conflict_high)
     b, hc, wc = motion_blocks(params)
