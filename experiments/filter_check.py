@@ -52,6 +52,7 @@ SCENES = {
     "same, ego 15 m/s (static objects only: the crossing car is beyond the grid)": lambda: synthetic.approach_scene(15.0, 3.0),
     "crossing 7 m/s, static ego": lambda: synthetic.vehicle_scene("crossing", 7.0, 0.0),
     "crossing 7 m/s, ego 5 m/s": lambda: synthetic.vehicle_scene("crossing", 7.0, 5.0),
+    "receding 5 m/s, static ego": lambda: synthetic.vehicle_scene("away", 5.0, 0.0),
     "receding 8 m/s, static ego": lambda: synthetic.vehicle_scene("away", 8.0, 0.0),
     "receding 12 m/s, ego 5 m/s": lambda: synthetic.vehicle_scene("away", 12.0, 5.0),
     "oncoming 10 m/s, ego 5 m/s": lambda: synthetic.vehicle_scene("toward", 10.0, 5.0),

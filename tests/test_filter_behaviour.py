@@ -608,6 +608,59 @@ def test_edge_velocity_recovers_the_velocity_of_moving_edges(velocity, max_media
     assert np.allclose(v_ref[both], v[both], atol=1e-3)
 
 
+def _departure_rows(params, speed_mps, phase_m, now_s=1.0, width_m=2.0):
+    """``(2, H, W)`` event ages of a rear face receding along x at ``speed_mps`` as the filter
+    records it (`dogm.edge_events`): one row of departures per 10 Hz scan, two cells behind the
+    face (no return within a cell), the face starting ``phase_m`` past the grid's x = 0."""
+    grid = params.grid
+    x, y = (np.broadcast_to(c, grid.shape) for c in grid.cell_centers(np))
+    ages = np.full((2,) + grid.shape, 1e3, np.float32)
+    for k in range(int(round(now_s * 10)) + 1):
+        row = np.abs(x - (phase_m + speed_mps * k / 10 - 2.25 * grid.resolution_m)) <= grid.resolution_m / 2
+        ages[1][row & (np.abs(y) <= width_m / 2)] = now_s - k / 10
+    return ages
+
+
+@pytest.mark.parametrize("resolution_m, max_bias_mps", [(0.1, 0.15), (0.2, 0.6)])
+def test_the_edge_velocity_of_a_receding_rear_face_seen_as_one_row_of_departures_per_scan(resolution_m, max_bias_mps):
+    """A rear face receding at 5 m/s leaves one row of departures per scan, 0.5 m apart (traced
+    on the check's receding car), and a 1 m block's plane fit holds two or three of them. On
+    the paper's 0.1 m grid the face's edge velocity is 5.06 m/s at every phase of the face
+    against the cells. On the 0.2 m grid the rows fall 2 or 3 cells apart by the phase, and the
+    fit's ridge (a quarter cell^2, 0.01 m^2) shrinks such narrow fits' gradients by 10-20 %:
+    4.88 / 6.38 m/s, 5.48 on average. That is the known overestimate behind the 0.2 m grid's
+    receding 5 m/s car (README, "Found, not reached"). The bound keeps it from growing."""
+    from dogm_jax.filter import dogm, reference
+    params = FilterParams(grid=GridSpec(-15.0, 15.0, -15.0, 15.0, resolution_m), num_particles=2**10, num_birth_particles=2**8)
+    fit = jax.jit(dogm.edge_velocity)
+    speeds = []
+    for phase in np.arange(5) * resolution_m / 5:  # a cell's worth of phases
+        ages = _departure_rows(params, 5.0, phase)
+        v, valid = (np.asarray(a) for a in fit(jnp.asarray(ages), params))
+        assert valid.sum() >= 4 and np.all(np.abs(v[valid][:, 1]) < 0.2)  # along the face's normal
+        speeds.append(float(np.median(v[valid][:, 0])))
+        v_ref, valid_ref = reference.edge_velocity(ages, params)
+        assert np.mean(valid_ref != valid) <= 0.02 and np.allclose(v_ref[valid & valid_ref], v[valid & valid_ref], atol=1e-3)
+    print(f"{resolution_m} m grid: edge speed of a face receding at 5 m/s over its phases {np.round(speeds, 2)}, mean {np.mean(speeds):.2f}")
+    assert abs(np.mean(speeds) - 5.0) < max_bias_mps
+
+
+# Measured (seeds 0-2, jax 0.10.2): error after 2 s 0.14 m/s (per seed 0.11-0.16), per cell 0.17,
+# dynamic-dominant after 1 s 1.00. On the tests' 0.2 m grid the same car misses the target
+# (0.70 m/s, six seeds; README "Found, not reached").
+@pytest.mark.slow
+def test_a_car_receding_at_5_mps_converges_on_the_papers_grid():
+    params = FilterParams(max_range_m=60.0)
+    results = [check_scene(params, synthetic.vehicle_scene("away", 5.0, 0.0), lidar=CHECK_LIDAR, seed=seed) for seed in (0, 1, 2)]
+    at_1s, at_2s = ([observed_for(r, seconds) for r in results] for seconds in (1.0, 2.0))
+    dynamic_1s = np.mean([r.moving_dynamic_share[t] for r, t in zip(results, at_1s)])
+    errors = [float(r.mean_velocity_error[t]) for r, t in zip(results, at_2s)]
+    cell_error_2s = np.mean([r.cell_velocity_error[t] for r, t in zip(results, at_2s)])
+    print(f"receding 5 m/s, paper grid (seeds 0-2): dynamic-dominant after 1 s {dynamic_1s:.2f}; error after 2 s "
+          f"{np.mean(errors):.2f} (per seed {np.round(errors, 2)}), per cell {cell_error_2s:.2f} m/s")
+    assert dynamic_1s >= 0.9 and np.mean(errors) < 0.5 and cell_error_2s < 1.0
+
+
 def test_an_edge_velocity_that_misses_its_own_constraints_is_not_valid():
     """Constraints that disagree still solve to a velocity; with ``edge_max_residual`` (the
     default) it is valid only where it meets them, and the edges of a moving box keep theirs."""
