@@ -624,12 +624,12 @@ def _departure_rows(params, speed_mps, phase_m, now_s=1.0, width_m=2.0):
 @pytest.mark.parametrize("resolution_m, max_bias_mps", [(0.1, 0.15), (0.2, 0.6)])
 def test_the_edge_velocity_of_a_receding_rear_face_seen_as_one_row_of_departures_per_scan(resolution_m, max_bias_mps):
     """A rear face receding at 5 m/s leaves one row of departures per scan, 0.5 m apart (traced
-    on the check's receding car), and a 1 m block's plane fit holds two or three of them. On
+    on the check's receding car), and a 1 m block's plane fit holds two of them. On
     the paper's 0.1 m grid the face's edge velocity is 5.06 m/s at every phase of the face
     against the cells. On the 0.2 m grid the rows fall 2 or 3 cells apart by the phase, and the
     fit's ridge (a quarter cell^2, 0.01 m^2) shrinks such narrow fits' gradients by 10-20 %:
     4.88 / 6.38 m/s, 5.48 on average. That is the known overestimate behind the 0.2 m grid's
-    receding 5 m/s car (README, "Found, not reached"). The bound keeps it from growing."""
+    receding 5 m/s car (the README's paragraph on it). The bound keeps it from growing."""
     from dogm_jax.filter import dogm, reference
     params = FilterParams(grid=GridSpec(-15.0, 15.0, -15.0, 15.0, resolution_m), num_particles=2**10, num_birth_particles=2**8)
     fit = jax.jit(dogm.edge_velocity)
@@ -647,7 +647,7 @@ def test_the_edge_velocity_of_a_receding_rear_face_seen_as_one_row_of_departures
 
 # Measured (seeds 0-2, jax 0.10.2): error after 2 s 0.14 m/s (per seed 0.11-0.16), per cell 0.17,
 # dynamic-dominant after 1 s 1.00. On the tests' 0.2 m grid the same car misses the target
-# (0.70 m/s, six seeds; README "Found, not reached").
+# (0.70 m/s, six seeds; the README's paragraph on it).
 @pytest.mark.slow
 def test_a_car_receding_at_5_mps_converges_on_the_papers_grid():
     params = FilterParams(max_range_m=60.0)
