@@ -251,13 +251,19 @@ def test_the_motion_evidence_guards_keep_a_parked_car_passed_at_15_mps_static(ch
 )
 def test_moving_vehicles_become_dynamic_and_their_velocity_converges(check_params, name, scene, min_dynamic_1s, max_error_2s,
                                                                      max_cell_error_2s):
-    results = [check_scene(check_params, scene, lidar=CHECK_LIDAR, seed=seed) for seed in SEEDS]
+    _assert_the_moving_car_converges(check_params, name, scene, SEEDS, min_dynamic_1s, max_error_2s, max_cell_error_2s)
+
+
+def _assert_the_moving_car_converges(params, name, scene, seeds, min_dynamic_1s, max_error_2s, max_cell_error_2s):
+    """Run ``scene`` over ``seeds``, print the moving car's figures (means over the seeds, read
+    after 1 s / 2 s of observation) and assert them, and static objects below 1 % D > 0.5."""
+    results = [check_scene(params, scene, lidar=CHECK_LIDAR, seed=seed) for seed in seeds]
     at_1s, at_2s = ([observed_for(r, seconds) for r in results] for seconds in (1.0, 2.0))
     dynamic_1s = np.mean([r.moving_dynamic_share[t] for r, t in zip(results, at_1s)])
     error_2s = np.mean([r.mean_velocity_error[t] for r, t in zip(results, at_2s)])
     cell_error_2s = np.mean([r.cell_velocity_error[t] for r, t in zip(results, at_2s)])
     static_dynamic = max(np.nanmax(r.static_dynamic_share[r.static_cells >= 20], initial=0.0) for r in results)
-    print(f"{name} (seeds {SEEDS}; first observed at frame {observed_for(results[0], 0.0)}): dynamic-dominant after 1 s "
+    print(f"{name} (seeds {tuple(seeds)}; first observed at frame {observed_for(results[0], 0.0)}): dynamic-dominant after 1 s "
           f"observed {dynamic_1s:.2f}; error after 2 s observed: mean {error_2s:.2f} (per seed "
           f"{[round(float(r.mean_velocity_error[t]), 2) for r, t in zip(results, at_2s)]}), per cell {cell_error_2s:.2f} m/s; "
           f"spread {np.mean([r.velocity_spread[t] for r, t in zip(results, at_2s)]):.2f} m/s; static-object cells with D > 0.5 "
@@ -650,15 +656,8 @@ def test_the_edge_velocity_of_a_receding_rear_face_seen_as_one_row_of_departures
 # (0.70 m/s, six seeds; the README's paragraph on it).
 @pytest.mark.slow
 def test_a_car_receding_at_5_mps_converges_on_the_papers_grid():
-    params = FilterParams(max_range_m=60.0)
-    results = [check_scene(params, synthetic.vehicle_scene("away", 5.0, 0.0), lidar=CHECK_LIDAR, seed=seed) for seed in (0, 1, 2)]
-    at_1s, at_2s = ([observed_for(r, seconds) for r in results] for seconds in (1.0, 2.0))
-    dynamic_1s = np.mean([r.moving_dynamic_share[t] for r, t in zip(results, at_1s)])
-    errors = [float(r.mean_velocity_error[t]) for r, t in zip(results, at_2s)]
-    cell_error_2s = np.mean([r.cell_velocity_error[t] for r, t in zip(results, at_2s)])
-    print(f"receding 5 m/s, paper grid (seeds 0-2): dynamic-dominant after 1 s {dynamic_1s:.2f}; error after 2 s "
-          f"{np.mean(errors):.2f} (per seed {np.round(errors, 2)}), per cell {cell_error_2s:.2f} m/s")
-    assert dynamic_1s >= 0.9 and np.mean(errors) < 0.5 and cell_error_2s < 1.0
+    _assert_the_moving_car_converges(FilterParams(max_range_m=60.0), "receding 5 m/s, paper grid",
+                                     synthetic.vehicle_scene("away", 5.0, 0.0), (0, 1, 2), 0.9, 0.5, 1.0)
 
 
 def test_an_edge_velocity_that_misses_its_own_constraints_is_not_valid():
