@@ -9,11 +9,13 @@ reported separately. Milliseconds are per grid update (a batch of 8 counts 8 upd
 
     python -m benchmarks.filter_throughput            # full table (a few minutes on 2 cores)
     python -m benchmarks.filter_throughput --quick    # 2^16 and 2^18, batch 1 only
-    python -m benchmarks.filter_throughput --log2-particles 18 --batches 1 --edge-velocity on straight no-face-heading no-likelihood off  # their cost
+    python -m benchmarks.filter_throughput --log2-particles 18 --batches 1 --edge-velocity on no-pooling straight no-face-heading no-likelihood off  # their cost
 
 ``--edge-velocity``: ``on`` is the default filter (the edge velocity and its likelihood, the
 face heading, turning particles with the face turn rate and the edge velocity's turn gate, the
-vacancy's motion gate, the motion evidence's static surface and unseen guards), ``no-guards``
+vacancy's motion gate, the motion evidence's static surface and unseen guards, the edge fits'
+departure pooling), ``no-pooling`` the default without the departure pooling (the default
+before it), ``no-guards``
 the default without those two guards (the default before them), ``no-motion-gate`` the default
 without the vacancy's motion gate, ``straight`` the default with straight-moving particles (so without the face turn rate and the
 gate: the default before them), ``no-face-heading`` that without the face heading,
@@ -36,7 +38,7 @@ from dogm_jax.sim import synthetic
 
 WARMUP_CALLS = 3
 _STRAIGHT = {"turn_rate_noise_rad_per_sqrt_s": 0.0}
-EDGE_SETTINGS = {"on": {}, "no-guards": {"static_surface_guard": False, "unseen_guard": False},
+EDGE_SETTINGS = {"on": {}, "no-pooling": {"edge_departure_pooling": False}, "no-guards": {"static_surface_guard": False, "unseen_guard": False},
                  "no-motion-gate": {"vacancy_motion_gate": 0.0}, "straight": _STRAIGHT, "no-face-heading": {**_STRAIGHT, "face_heading_concentration": 0.0},
                  "no-likelihood": {**_STRAIGHT, "edge_likelihood_std": 0.0, "face_heading_concentration": 0.0},
                  "off": {**_STRAIGHT, "edge_velocity": False, "face_heading_concentration": 0.0}}
@@ -99,7 +101,7 @@ def main():
     parser.add_argument("--numpy-repeats", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="2^16 and 2^18 at batch 1, fewer repeats")
     parser.add_argument("--edge-velocity", nargs="+", choices=list(EDGE_SETTINGS), default=["on"],
-                        help="the filter of the rows: on (the default), no-guards, no-motion-gate, straight, no-face-heading, no-likelihood, off "
+                        help="the filter of the rows: on (the default), no-pooling, no-guards, no-motion-gate, straight, no-face-heading, no-likelihood, off "
                              "(several: their cost, measured in one run)")
     args = parser.parse_args()
     if args.quick:

@@ -182,7 +182,7 @@ def test_a_config_without_the_vacancy_arrival_gate_keeps_the_digests_of_before_i
         assert "face_heading_concentration" not in stored and "turn_rate_noise_rad_per_sqrt_s" not in stored
         assert "face_turn_rate_std_rad_per_s" not in stored and "edge_turn_gate_rad_per_s" not in stored
         assert "vacancy_motion_gate" not in stored
-        assert "static_surface_guard" not in stored and "unseen_guard" not in stored
+        assert "static_surface_guard" not in stored and "unseen_guard" not in stored and "edge_departure_pooling" not in stored
 
 
 def test_a_config_without_the_face_heading_reads_back_without_it():
@@ -225,11 +225,12 @@ def test_a_config_without_the_vacancy_motion_gate_reads_back_without_it():
     assert config_from_json(stored_off).filter.vacancy_motion_gate == 0.0
 
 
-@pytest.mark.parametrize("guard", ["reveal_guard", "static_surface_guard", "unseen_guard"])
+@pytest.mark.parametrize("guard", ["reveal_guard", "static_surface_guard", "unseen_guard", "edge_departure_pooling"])
 def test_a_config_without_a_motion_evidence_guard_reads_back_without_it(guard):
     """The motion evidence's guards (the reveal guard, the static surface guard and the unseen
-    guard, on by default) are stored; a stored config without one (every dataset built before it)
-    reads back with it off, and a config with it off stores what it stored before."""
+    guard) and the edge fits' departure pooling, flags on by default, are stored; a stored config
+    without one (every dataset built before it) reads back with it off, and a config with it off
+    stores what it stored before."""
     from dogm_jax.data.build import BuildConfig, config_from_json
     on = BuildConfig()
     off = dataclasses.replace(on, filter=on.filter.replace(**{guard: False}))

@@ -214,9 +214,13 @@ def test_the_motion_evidence_guards_keep_a_parked_car_passed_at_15_mps_static(ch
 # first observed frame (`filter_check.observed_for`): the crossing car beside a moving ego enters
 # at frame 2, the oncoming one at frame 6; the others are seen from the first scan. The error's
 # truth is the body's velocity at each cell (`filter_check`: a turning car's inner side and rear
-# move otherwise than its centre). Measured with the motion evidence's static surface and unseen
-# guards (seeds 0-5, jax 0.10.2; error / per-cell error after 2 s in m/s, dynamic-dominant share
-# after 1 s): away 0.12 / 0.32, 1.00; toward 0.48 / 0.49, 1.00; turning 0.21 / 0.56, 1.00;
+# move otherwise than its centre). Measured with the edge fits' departure pooling (seeds 0-5, jax
+# 0.10.2; error / per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away at
+# 5 m/s 0.42 / 0.43, 1.00 (0.70 / 0.70 without the pooling); away at 12 m/s 0.14 / 0.32, 1.00;
+# toward 0.48 / 0.49, 1.00; turning 0.21 / 0.56, 1.00; crossing beside a moving ego 0.17 / 0.29,
+# 0.97; crossing seen by a static ego 0.20 / 0.38, 1.00; the approach scene's crossing car 0.35 /
+# 0.48, 1.00 with a 5 m/s ego and 0.16 / 0.51, 1.00 with a 10 m/s one. With the motion evidence's
+# static surface and unseen guards, before the pooling: away 0.12 / 0.32, 1.00; toward 0.48 / 0.49, 1.00; turning 0.21 / 0.56, 1.00;
 # crossing beside a moving ego 0.15 / 0.28, 0.97; crossing seen by a static ego 0.17 / 0.36, 1.00;
 # the approach scene's crossing car 0.38 / 0.51, 1.00 with a 5 m/s ego (seeds 6-11: 0.30, 0.26
 # without the guards) and 0.15 / 0.53, 1.00 with a 10 m/s one. Before the guards, with the
@@ -240,6 +244,7 @@ def test_the_motion_evidence_guards_keep_a_parked_car_passed_at_15_mps_static(ch
 @pytest.mark.parametrize(
     "name, scene, min_dynamic_1s, max_error_2s, max_cell_error_2s",
     [
+        ("away 5 m/s", synthetic.vehicle_scene("away", 5.0, 0.0), 0.9, 0.5, 1.0),
         ("away 12 m/s, ego 5 m/s", synthetic.vehicle_scene("away", 12.0, 5.0), 0.9, 0.5, 1.0),
         ("toward 10 m/s, ego 5 m/s", synthetic.vehicle_scene("toward", 10.0, 5.0), 0.9, 0.5, 1.0),
         ("turning 7 m/s", synthetic.vehicle_scene("turning", 7.0, 0.0), 0.9, 0.5, 1.0),
@@ -584,10 +589,10 @@ def _edge_ages(params, velocity, now_s=1.0, length_m=4.0, width_m=2.0):
     return ages
 
 
-# Measured: median / 90th-percentile error 0.10 / 0.10 m/s along a grid axis, 0.69 / 1.41 on the
-# diagonal (the fronts' cell steps). Not asserted: at 10.4 m/s ((-10, 3)) the median error is 3.3
+# Measured: median / 90th-percentile error 0.10 / 0.10 m/s along a grid axis, 0.39 / 0.79 on the
+# diagonal (the fronts' cell steps; 0.69 / 1.41 before the departure pooling). Not asserted: at 10.4 m/s ((-10, 3)) the median error is 3.3
 # m/s: a front crossing a 1 m block in one 10 Hz scan leaves one event time there (README).
-@pytest.mark.parametrize("velocity, max_median, max_p90", [((7.0, 0.0), 0.5, 0.5), ((0.0, -7.0), 0.5, 0.5), ((4.0, 4.0), 1.0, 2.0)])
+@pytest.mark.parametrize("velocity, max_median, max_p90", [((7.0, 0.0), 0.5, 0.5), ((0.0, -7.0), 0.5, 0.5), ((4.0, 4.0), 0.6, 1.2)])
 def test_edge_velocity_recovers_the_velocity_of_moving_edges(velocity, max_median, max_p90):
     """The edge timing of a moving box gives its velocity where its edges passed, in any
     direction (front, rear and sides have different normals), and nothing where no edge moved."""
@@ -627,15 +632,15 @@ def _departure_rows(params, speed_mps, phase_m, now_s=1.0, width_m=2.0):
     return ages
 
 
-@pytest.mark.parametrize("resolution_m, max_bias_mps", [(0.1, 0.15), (0.2, 0.6)])
-def test_the_edge_velocity_of_a_receding_rear_face_seen_as_one_row_of_departures_per_scan(resolution_m, max_bias_mps):
+@pytest.mark.parametrize("resolution_m", [0.1, 0.2])
+def test_the_edge_velocity_of_a_receding_rear_face_seen_as_one_row_of_departures_per_scan(resolution_m):
     """A rear face receding at 5 m/s leaves one row of departures per scan, 0.5 m apart (traced
-    on the check's receding car), and a 1 m block's plane fit holds two of them. On
-    the paper's 0.1 m grid the face's edge velocity is 5.06 m/s at every phase of the face
-    against the cells. On the 0.2 m grid the rows fall 2 or 3 cells apart by the phase, and the
-    fit's ridge (a quarter cell^2, 0.01 m^2) shrinks such narrow fits' gradients by 10-20 %:
-    4.88 / 6.38 m/s, 5.48 on average. That is the known overestimate behind the 0.2 m grid's
-    receding 5 m/s car (the README's paragraph on it). The bound keeps it from growing."""
+    on the check's receding car), and a 1 m block's plane fit holds two of them. On the 0.2 m
+    grid the rows fall 2 or 3 cells apart by the phase, and the block's own fit, stretched by its
+    ridge (a quarter cell^2, 0.01 m^2), read 4.88 / 6.38 m/s, 5.48 on average: the overestimate
+    behind the 0.2 m grid's receding 5 m/s car (the README). Fitted together with the agreeing
+    neighbours (`dogm._pool_agreeing_blocks`), which hold the other scans' rows: 4.88 / 5.16 m/s,
+    4.99 on average; on the paper's 0.1 m grid 4.91 at every phase (5.06 by each block alone)."""
     from dogm_jax.filter import dogm, reference
     params = FilterParams(grid=GridSpec(-15.0, 15.0, -15.0, 15.0, resolution_m), num_particles=2**10, num_birth_particles=2**8)
     fit = jax.jit(dogm.edge_velocity)
@@ -648,12 +653,43 @@ def test_the_edge_velocity_of_a_receding_rear_face_seen_as_one_row_of_departures
         v_ref, valid_ref = reference.edge_velocity(ages, params)
         assert np.mean(valid_ref != valid) <= 0.02 and np.allclose(v_ref[valid & valid_ref], v[valid & valid_ref], atol=1e-3)
     print(f"{resolution_m} m grid: edge speed of a face receding at 5 m/s over its phases {np.round(speeds, 2)}, mean {np.mean(speeds):.2f}")
-    assert abs(np.mean(speeds) - 5.0) < max_bias_mps
+    assert abs(np.mean(speeds) - 5.0) < 0.15 and max(abs(np.asarray(speeds) - 5.0)) < 0.3
 
 
-# Measured (seeds 0-2, jax 0.10.2): error after 2 s 0.14 m/s (per seed 0.11-0.16), per cell 0.17,
-# dynamic-dominant after 1 s 1.00. On the tests' 0.2 m grid the same car misses the target
-# (0.70 m/s, six seeds; the README's paragraph on it).
+def test_the_departure_pooling_fits_a_block_only_with_neighbours_whose_faces_agree():
+    """Two receding rear faces in neighbouring blocks, one moving along x and one along y (the
+    faces of a turning car, a corner): each block's departure gradient is what it is with the
+    other face absent, so faces with other normals never enter a block's fit; and the pooling
+    changes the gradients where the neighbours agree (the face's other rows)."""
+    from dogm_jax.filter import dogm, reference
+    params = FilterParams(grid=GridSpec(-15.0, 15.0, -15.0, 15.0, 0.2), num_particles=2**10, num_birth_particles=2**8)
+    along_x = _departure_rows(params, 5.0, 0.0)
+    along_x = np.where(along_x < params.edge_window_s, along_x, 1e3)  # the rows the fits see: x in [2.1, 4.5] m, y in [-0.9, 0.9]
+    # The same face turned to recede along y (the square grid's transpose swaps x and y: x in
+    # [-0.9, 0.9], y in [2.1, 4.5]), moved 2 m toward +x and 1 m toward -y (x falls with the row,
+    # y with the column): x in [1.1, 2.9], y in [1.1, 3.5], the blocks beside the first face's.
+    b, _, _ = dogm.motion_blocks(params)
+    along_y = np.roll(np.swapaxes(along_x, 1, 2), (-2 * b, b), axis=(1, 2))
+    both = np.minimum(along_x, along_y)
+    assert not ((along_x < 1e3) & (along_y < 1e3)).any()  # no cell holds both faces' events
+    gradients = jax.jit(dogm._edge_gradients, static_argnums=(1, 2))
+    g_both, w_both = (np.asarray(a)[1] for a in gradients(jnp.asarray(both), params, (False, True)))
+    touching = 0
+    for alone in (along_x, along_y):
+        g_alone, w_alone = (np.asarray(a)[1] for a in gradients(jnp.asarray(alone), params, (False, True)))
+        mine = w_alone > 0
+        assert np.array_equal(w_both[mine], w_alone[mine]) and np.array_equal(g_both[mine], g_alone[mine])
+        other = (w_both > 0) & ~mine
+        touching += int((mine & (np.asarray(jax.lax.reduce_window(jnp.asarray(other, jnp.float32), 0.0, jax.lax.max, (3, 3), (1, 1), "SAME")) > 0)).sum())
+    assert touching >= 2  # the faces' blocks are neighbours: the test tests something
+    g_own, _ = (np.asarray(a)[1] for a in gradients(jnp.asarray(both), params, (False, False)))
+    assert not np.allclose(g_own[w_both > 0], g_both[w_both > 0])
+    print(f"{int((w_both > 0).sum())} blocks with departure fits, {touching} beside the other face's")
+
+
+# Measured (seeds 0-2, jax 0.10.2), with the departure pooling: error after 2 s 0.19 m/s, per cell
+# 0.22, dynamic-dominant after 1 s 1.00 (without it 0.14 / 0.17). The tests' 0.2 m grid: the
+# convergence test above (0.42; 0.70 without the pooling).
 @pytest.mark.slow
 def test_a_car_receding_at_5_mps_converges_on_the_papers_grid():
     _assert_the_moving_car_converges(FilterParams(max_range_m=60.0), "receding 5 m/s, paper grid",

@@ -697,12 +697,15 @@ def arrival_since_departure(edge_age, dt):
     return jnp.where(edge_age[0] < edge_age[1], edge_age[0] + dt, _NEVER_S)
 
 
-def _edge_gradients(age, params: FilterParams):
+def _edge_gradients(age, params: FilterParams, pooled: tuple[bool, ...] = ()):
     """Per block, the least-squares plane ``t = a + g . p`` through the times ``t = -age`` of the
     recent events (younger than ``edge_window_s``) at cell centres ``p``, for each kind of event.
 
     Args:
       age: ``(K, H, W)`` seconds since each cell's last event of each of K kinds.
+      pooled: per kind, whether a valid block's gradient comes from its events together with
+        those of the neighbours that agree with it (`_pool_agreeing_blocks`); its weight and
+        validity stay its own fit's.
     Returns:
       ``(g (K, Hc, Wc, 2) s/m in the grid frame, weight (K, Hc, Wc))``: weight = events x R^2 of
       the fit where the fit is valid (at least ``edge_min_events`` events, two event times, R^2
@@ -732,6 +735,22 @@ def _edge_gradients(age, params: FilterParams):
     m3 = jnp.moveaxis(m3, 1, -3)  # (K, Hc, Wc, t^k, x^p, y^q)
     sums = jnp.stack([m3[..., 0, 0, 0], m3[..., 0, 1, 0], m3[..., 0, 0, 1], m3[..., 1, 0, 0], m3[..., 0, 2, 0],
                       m3[..., 0, 0, 2], m3[..., 0, 1, 1], m3[..., 1, 1, 0], m3[..., 1, 0, 1], m3[..., 2, 0, 0]], -1)
+    g, r2, valid = _plane_fit(sums, params)
+    fits = []
+    for kind in range(kinds):
+        g_kind = g[kind]
+        if kind < len(pooled) and pooled[kind]:
+            g_pooled, _, valid_pooled = _plane_fit(_pool_agreeing_blocks(sums[kind], g[kind], valid[kind], b * res), params)
+            g_kind = jnp.where((valid[kind] & valid_pooled)[..., None], g_pooled, g_kind)
+        fits.append(g_kind)
+    g = jnp.stack(fits)
+    return g, jnp.where(valid, sums[..., 0] * r2, 0.0)
+
+
+def _plane_fit(sums, params: FilterParams):
+    """The least-squares planes of `_edge_gradients` from their sums ``(..., 10)`` (w, wx, wy,
+    wt, wx^2, wy^2, wxy, wxt, wyt, wt^2): ``(g (..., 2), R^2 (...), valid (...))``."""
+    res = params.grid.resolution_m
     n = sums[..., 0]
     m = sums / jnp.maximum(n, 1.0)[..., None]
     mx, my, mt = m[..., 1], m[..., 2], m[..., 3]
@@ -746,7 +765,59 @@ def _edge_gradients(age, params: FilterParams):
     # ctt > 0.03^2 s^2: the events span two scan times at least (two 10 Hz scans: 0.05^2).
     valid = ((n >= params.edge_min_events) & (ctt > 0.03**2) & (r2 > params.edge_min_fit)
              & (gx * gx + gy * gy > 1.0 / params.max_speed_mps ** 2))
-    return jnp.stack([gx, gy], -1), jnp.where(valid, n * r2, 0.0)
+    return jnp.stack([gx, gy], -1), r2, valid
+
+
+def _shift_sums(sums, dx, dy):
+    """Event sums ``(..., 10)`` (as in `_plane_fit`) of the same events at positions moved by
+    ``(dx, dy)`` m, ``p -> p + d``."""
+    n, sx, sy, st, sxx, syy, sxy, sxt, syt, stt = jnp.moveaxis(sums, -1, 0)
+    return jnp.stack([n, sx + dx * n, sy + dy * n, st, sxx + 2 * dx * sx + dx * dx * n, syy + 2 * dy * sy + dy * dy * n,
+                      sxy + dx * sy + dy * sx + dx * dy * n, sxt + dx * st, syt + dy * st, stt], -1)
+
+
+# Neighbouring blocks whose departure fits agree are fitted together (`_pool_agreeing_blocks`):
+# their normals within acos(0.8) = 37 degrees, their normal speeds within a factor of 2.
+_POOL_MIN_COS = 0.8
+_POOL_MAX_SPEED_RATIO = 2.0
+
+
+def _pool_agreeing_blocks(sums, g, valid, block_m):
+    """Each valid block's event sums ``(Hc, Wc, 10)`` (as in `_plane_fit`) plus those of the 8
+    neighbours whose own fits ``g`` ``(Hc, Wc, 2)`` are valid and agree with its own: the
+    normals within ``acos(_POOL_MIN_COS)``, the normal speeds within ``_POOL_MAX_SPEED_RATIO``.
+
+    Why, for the departures: a scan records one row of them, the cells just behind a receding
+    face (`edge_events`: a correct prediction has moved the occupancy on from the cells further
+    back). At 5 m/s the rows are 0.5 m apart, so a 1 m block holds two, and on the 0.2 m grid
+    they fall 2 or 3 cells apart by the face's phase: the block's fit reads 4 or 6 m/s, and the
+    ridge of the fit stretches both (the check's receding 5 m/s car: 0.70 m/s error after 2 s).
+    Its neighbours along the motion hold the rows of the other scans of ``edge_window_s``:
+    fitted together, up to 3 m of them, they read the face's speed (synthetic rear face over
+    its phases: 5.48 -> 4.99 m/s on the 0.2 m grid). Only the agreeing ones: a 3 m fit of every
+    event mixes a turning car's faces (turning car 0.21 -> 0.66 m/s). Not the arrivals: a front
+    leaves every cell it enters, and pooled arrivals made the oncoming car worse (0.48 -> 0.54
+    m/s, six seeds; the README).
+    """
+    hc, wc, _ = sums.shape
+    offsets = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)]
+
+    def neighbours(a):
+        """``(Hc, Wc, ...)`` -> ``(8, Hc, Wc, ...)``: each block's neighbour at each offset (zeros outside)."""
+        padded = jnp.pad(a, ((1, 1), (1, 1)) + ((0, 0),) * (a.ndim - 2))
+        return jnp.stack([padded[1 + di:1 + di + hc, 1 + dj:1 + dj + wc] for di, dj in offsets])
+
+    g_nb = neighbours(g)
+    norm, norm_nb = jnp.hypot(g[..., 0], g[..., 1]), jnp.hypot(g_nb[..., 0], g_nb[..., 1])
+    dot = g[..., 0] * g_nb[..., 0] + g[..., 1] * g_nb[..., 1]
+    agree = (valid & neighbours(valid) & (dot > _POOL_MIN_COS * norm * norm_nb)
+             & (norm_nb < _POOL_MAX_SPEED_RATIO * norm) & (norm < _POOL_MAX_SPEED_RATIO * norm_nb))
+    # In the block's own frame: positions inside a block fall with the row and the column
+    # (`_edge_gradients`' offsets), so a block one row further on lies a block_m lower in x.
+    shift = -block_m * np.asarray(offsets, np.float32)[:, None, None, :]  # (8, 1, 1, 2)
+    shifted = jnp.where(agree[..., None], _shift_sums(neighbours(sums), shift[..., 0], shift[..., 1]), 0.0)
+    # Added one by one: a sum over the 8 XLA hands to YNNPACK with its producers (2.4 ms a step).
+    return functools.reduce(jnp.add, list(shifted), sums)
 
 
 class EdgeConstraints(NamedTuple):
@@ -759,7 +830,7 @@ class EdgeConstraints(NamedTuple):
 def edge_constraints(edge_age, params: FilterParams) -> EdgeConstraints:
     """The edge-time gradients of a block's neighbourhood, arrivals and departures together, as
     the moments of their constraints ``g . v = 1`` (``edge_age`` ``(2, H, W)``, `edge_events`)."""
-    g, w = _edge_gradients(edge_age, params)
+    g, w = _edge_gradients(edge_age, params, pooled=(False, params.edge_departure_pooling))
     gx, gy = g[..., 0], g[..., 1]
     moments = jnp.sum(jnp.stack([w, w * gx * gx, w * gy * gy, w * gx * gy, w * gx, w * gy], -1), 0)
     moments = _neighbourhood(moments, jax.lax.add, 0.0)

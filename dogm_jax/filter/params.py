@@ -2,7 +2,7 @@
 
 `FilterParams` is a pytree: the float parameters are leaves (changing them does not recompile a
 jitted step) and the ones that decide what is compiled (grid, particle counts, azimuth bins, the
-no-return policy, the motion radius, the edge velocity, the turn-rate noise, the edge
+no-return policy, the motion radius, the edge velocity and its departure pooling, the turn-rate noise, the edge
 likelihood's std, the face heading's concentration and the face turn rate's std and gate, whose
 zeros switch them off) are static
 metadata. Pass it to `vmap` with ``in_axes=None``.
@@ -19,7 +19,7 @@ from dogm_jax.errors import ConfigError
 from dogm_jax.grid import GridSpec
 
 _STATIC_FIELDS = ("grid", "num_particles", "num_birth_particles", "num_azimuth_bins", "no_return_is_free", "motion_radius_m",
-                  "reveal_guard", "static_surface_guard", "unseen_guard", "edge_velocity", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std",
+                  "reveal_guard", "static_surface_guard", "unseen_guard", "edge_velocity", "edge_departure_pooling", "turn_rate_noise_rad_per_sqrt_s", "edge_likelihood_std",
                   "face_heading_concentration", "face_turn_rate_std_rad_per_s", "edge_turn_gate_rad_per_s")
 
 
@@ -129,6 +129,11 @@ class FilterParams:
         block that makes its edge velocity valid (> 0).
       edge_min_fit: R^2 a block's plane fit of the event times needs, in [0, 1). Newborn
         particles where the edge velocity is valid are born at it (``informed_birth_std_mps``).
+      edge_departure_pooling (static): fit each block's departures together with those of the
+        neighbouring blocks whose own departure fits agree with its (True, the default;
+        `dogm._pool_agreeing_blocks`: a scan leaves one row of departures, so a 1 m block holds
+        two rows of a 5 m/s rear), or each block's alone (False: the filter from before it, bit
+        for bit, and what a stored config without the field ran).
       edge_max_residual: the edge velocity is valid only where it meets the constraints it was
         solved from: their mean squared relative normal-speed error ``mean_w (g . v - 1)^2`` at
         it below this (>= 0; 0: no such test, the filter from before it). Inconsistent
@@ -206,6 +211,7 @@ class FilterParams:
     edge_window_s: float = 0.6
     edge_min_events: float = 3.0
     edge_min_fit: float = 0.5
+    edge_departure_pooling: bool = True
     edge_max_residual: float = 0.3
     edge_likelihood_std: float = 0.15
     edge_likelihood_floor: float = 0.1
@@ -231,7 +237,7 @@ class FilterParams:
             "appearance_dynamic_fraction": fraction, "vacancy_check": fraction, "vacancy_threshold": number(0, 1, hi_open=True), "birth_probability": mass,
             "vacancy_arrival_gate": fraction, "vacancy_arrival_time_s": positive, "vacancy_motion_gate": fraction,
             "edge_velocity": flag(), "edge_event_mass": mass, "edge_window_s": positive, "edge_min_events": positive,
-            "edge_min_fit": number(0, 1, hi_open=True), "edge_max_residual": non_negative, "edge_likelihood_std": non_negative,
+            "edge_min_fit": number(0, 1, hi_open=True), "edge_departure_pooling": flag(), "edge_max_residual": non_negative, "edge_likelihood_std": non_negative,
             "edge_likelihood_floor": non_negative, "edge_likelihood_gate": positive,
             "face_heading_concentration": non_negative, "face_turn_rate_std_rad_per_s": non_negative,
             "edge_turn_gate_rad_per_s": non_negative,
@@ -263,13 +269,13 @@ TURN_FIELDS = ("turn_rate_noise_rad_per_sqrt_s",)
 # What a stored config (a manifest, a checkpoint's config) that lacks a field was written with:
 # configs from before the edge velocity existed ran the filter without it, and those from before
 # the turn rate with straight-moving particles, and those from before the vacancy's arrival gate,
-# the reveal guard, the face heading, the face turn rate, the vacancy's motion gate or the static
-# surface and unseen guards without them (see `read_stored_fields` for the edge likelihood, the
+# the reveal guard, the face heading, the face turn rate, the vacancy's motion gate, the static
+# surface and unseen guards or the edge fits' departure pooling without them (see `read_stored_fields` for the edge likelihood, the
 # edge velocity's residual test and the gate's time constant).
 ABSENT_FIELD_VALUES = {"edge_velocity": False, "turn_rate_noise_rad_per_sqrt_s": 0.0, "vacancy_arrival_gate": 0.0,
                        "reveal_guard": False, "face_heading_concentration": 0.0, "face_turn_rate_std_rad_per_s": 0.0,
                        "edge_turn_gate_rad_per_s": 0.0, "vacancy_motion_gate": 0.0,
-                       "static_surface_guard": False, "unseen_guard": False}
+                       "static_surface_guard": False, "unseen_guard": False, "edge_departure_pooling": False}
 
 
 def read_stored_fields(fields: dict) -> dict:
@@ -296,7 +302,7 @@ def stored_fields(fields: dict) -> dict:
     of `ABSENT_FIELD_VALUES` that holds the value configs without it were written with (a zero
     turn-rate noise: straight particles; a zero ``vacancy_arrival_gate``: the vacancy rule from
     before it, whose time constant is then left out too; no reveal guard; no face heading; no face
-    turn rate; no motion gate), a zero
+    turn rate; no motion gate; no departure pooling), a zero
     ``edge_max_residual`` and, with a zero ``edge_likelihood_std``, the edge likelihood's
     fields, so a dataset or a run of the filter without them has the config (and the digests)
     of one from before they existed.

@@ -128,21 +128,16 @@ def _edge_fit(edge_age, params: FilterParams):
     x = np.broadcast_to(-res * (np.arange(params.grid.rows, dtype=f32)[:, None] % b), params.grid.shape)
     y = np.broadcast_to(-res * (np.arange(params.grid.cols, dtype=f32)[None, :] % b), params.grid.shape)
     constraints = 0
-    for age in edge_age:
+    for kind, age in enumerate(edge_age):
         w = (age < f32(params.edge_window_s)).astype(f32)
         t = -np.minimum(age, f32(params.edge_window_s))
         sums = _block_sum(np.stack([w, w * x, w * y, w * t, w * x * x, w * y * y, w * x * y, w * x * t, w * y * t, w * t * t], -1), params)
-        n = sums[..., 0]
-        mx, my, mt, mxx, myy, mxy, mxt, myt, mtt = np.moveaxis(sums[..., 1:] / np.maximum(n, f32(1))[..., None], -1, 0)
-        ridge = f32(0.5) * res * f32(0.5) * res
-        cxx, cyy, cxy = mxx - mx * mx + ridge, myy - my * my + ridge, mxy - mx * my
-        cxt, cyt, ctt = mxt - mx * mt, myt - my * mt, mtt - mt * mt
-        det = cxx * cyy - cxy * cxy
-        gx, gy = (cyy * cxt - cxy * cyt) / det, (cxx * cyt - cxy * cxt) / det
-        r2 = (gx * cxt + gy * cyt) / np.maximum(ctt, f32(1e-12))
-        valid = ((n >= params.edge_min_events) & (ctt > f32(0.03) ** 2) & (r2 > params.edge_min_fit)
-                 & (gx * gx + gy * gy > f32(1.0 / params.max_speed_mps ** 2)))
-        wb = np.where(valid, n * r2, f32(0))
+        gx, gy, r2, valid = _plane_fit(sums, params)
+        if kind == 1 and params.edge_departure_pooling:
+            pooled = _pool_agreeing_blocks(sums, gx, gy, valid, f32(b) * res)
+            px, py, _, pooled_valid = _plane_fit(pooled, params)
+            gx, gy = np.where(valid & pooled_valid, px, gx), np.where(valid & pooled_valid, py, gy)
+        wb = np.where(valid, sums[..., 0] * r2, f32(0))
         constraints = constraints + np.stack([wb, wb * gx * gx, wb * gy * gy, wb * gx * gy, wb * gx, wb * gy], -1)
     constraints = _window(constraints.astype(f32), 1, np.sum)
     weight = constraints[..., 0]
@@ -156,6 +151,50 @@ def _edge_fit(edge_age, params: FilterParams):
     if params.edge_max_residual > 0:
         valid = valid & (_edge_residual(moments, vx, vy) < f32(params.edge_max_residual))
     return np.stack([vx, vy], -1).astype(f32), valid, moments
+
+
+def _plane_fit(sums, params: FilterParams):
+    """Per block, the plane ``t = a + g . p`` from the sums ``(Hc, Wc, 10)`` of w, wx, wy, wt,
+    wx^2, wy^2, wxy, wxt, wyt, wt^2: ``(gx, gy, R^2, valid)`` (`dogm._plane_fit`)."""
+    res = f32(params.grid.resolution_m)
+    n = sums[..., 0]
+    mx, my, mt, mxx, myy, mxy, mxt, myt, mtt = np.moveaxis(sums[..., 1:] / np.maximum(n, f32(1))[..., None], -1, 0)
+    ridge = f32(0.5) * res * f32(0.5) * res
+    cxx, cyy, cxy = mxx - mx * mx + ridge, myy - my * my + ridge, mxy - mx * my
+    cxt, cyt, ctt = mxt - mx * mt, myt - my * mt, mtt - mt * mt
+    det = cxx * cyy - cxy * cxy
+    gx, gy = (cyy * cxt - cxy * cyt) / det, (cxx * cyt - cxy * cxt) / det
+    r2 = (gx * cxt + gy * cyt) / np.maximum(ctt, f32(1e-12))
+    valid = ((n >= params.edge_min_events) & (ctt > f32(0.03) ** 2) & (r2 > params.edge_min_fit)
+             & (gx * gx + gy * gy > f32(1.0 / params.max_speed_mps ** 2)))
+    return gx, gy, r2, valid
+
+
+def _pool_agreeing_blocks(sums, gx, gy, valid, block_m):
+    """Each valid block's sums plus those of its 8 neighbours whose valid fits agree with its own
+    (normals within acos 0.8, normal speeds within 2x), moved into its frame (`dogm._pool_agreeing_blocks`)."""
+    hc, wc, _ = sums.shape
+    norm = np.hypot(gx, gy)
+    pooled = sums.copy()
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if di == 0 and dj == 0:
+                continue
+            # The neighbour (i + di, j + dj) of each block (i, j), where it is inside the grid.
+            rows_c, rows_n = slice(max(-di, 0), hc - max(di, 0)), slice(max(di, 0), hc - max(-di, 0))
+            cols_c, cols_n = slice(max(-dj, 0), wc - max(dj, 0)), slice(max(dj, 0), wc - max(-dj, 0))
+            gxc, gyc, nc = gx[rows_c, cols_c], gy[rows_c, cols_c], norm[rows_c, cols_c]
+            gxn, gyn, nn = gx[rows_n, cols_n], gy[rows_n, cols_n], norm[rows_n, cols_n]
+            agree = (valid[rows_c, cols_c] & valid[rows_n, cols_n] & (gxc * gxn + gyc * gyn > f32(0.8) * nc * nn)
+                     & (nn < f32(2) * nc) & (nc < f32(2) * nn))
+            # Positions inside a block fall with its row and column: the neighbour's events lie
+            # di (dj) blocks lower in x (y) in the block's frame.
+            dx, dy = -f32(di) * block_m, -f32(dj) * block_m
+            n, sx, sy, st, sxx, syy, sxy, sxt, syt, stt = np.moveaxis(sums[rows_n, cols_n], -1, 0)
+            moved = np.stack([n, sx + dx * n, sy + dy * n, st, sxx + 2 * dx * sx + dx * dx * n, syy + 2 * dy * sy + dy * dy * n,
+                              sxy + dx * sy + dy * sx + dx * dy * n, sxt + dx * st, syt + dy * st, stt], -1)
+            pooled[rows_c, cols_c] += np.where(agree[..., None], moved, f32(0))
+    return pooled
 
 
 def _edge_residual(m, vx, vy):

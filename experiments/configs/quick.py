@@ -22,12 +22,13 @@ from dogm_jax.sim.scene import SimConfig
 # with (`demo.py`, `medium.py`): without the edge velocity, added after them, and with the two
 # defaults that changed after them, the vacancy's arrival gate (off), the motion memory (0.5 s)
 # and the reveal guard (off), and without the face heading, the turning particles, the face
-# turn rate, the vacancy's motion gate and the static surface and unseen guards (added or made
-# the default after them).
+# turn rate, the vacancy's motion gate, the static surface and unseen guards and the edge fits'
+# departure pooling (added or made the default after them).
 FILTER_OF_COMMITTED_RESULTS = {"edge_velocity": False, "vacancy_arrival_gate": 0.0, "motion_memory_s": 0.5,
                                "reveal_guard": False, "face_heading_concentration": 0.0, "turn_rate_noise_rad_per_sqrt_s": 0.0,
                                "face_turn_rate_std_rad_per_s": 0.0, "edge_turn_gate_rad_per_s": 0.0,
-                               "vacancy_motion_gate": 0.0, "static_surface_guard": False, "unseen_guard": False}
+                               "vacancy_motion_gate": 0.0, "static_surface_guard": False, "unseen_guard": False,
+                               "edge_departure_pooling": False}
 
 
 def get_config() -> ExperimentConfig:
