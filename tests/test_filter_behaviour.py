@@ -662,7 +662,7 @@ def test_the_departure_pooling_fits_a_block_only_with_neighbours_whose_faces_agr
     faces of a turning car, a corner): each block's departure gradient is what it is with the
     other face absent, so faces with other normals never enter a block's fit; and the pooling
     changes the gradients where the neighbours agree (the face's other rows)."""
-    from dogm_jax.filter import dogm, reference
+    from dogm_jax.filter import dogm
     params = FilterParams(grid=GridSpec(-15.0, 15.0, -15.0, 15.0, 0.2), num_particles=2**10, num_birth_particles=2**8)
     along_x = _departure_rows(params, 5.0, 0.0)
     along_x = np.where(along_x < params.edge_window_s, along_x, 1e3)  # the rows the fits see: x in [2.1, 4.5] m, y in [-0.9, 0.9]
