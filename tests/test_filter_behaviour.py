@@ -216,11 +216,10 @@ def test_the_motion_evidence_guards_keep_a_parked_car_passed_at_15_mps_static(ch
 # truth is the body's velocity at each cell (`filter_check`: a turning car's inner side and rear
 # move otherwise than its centre). Measured with the edge fits' departure pooling (seeds 0-5, jax
 # 0.10.2; error / per-cell error after 2 s in m/s, dynamic-dominant share after 1 s): away at
-# 5 m/s 0.45 / 0.45, 1.00 (0.48 under jax 0.12.1, at the edge; 0.70 / 0.70 without the pooling);
-# away at 12 m/s 0.14 / 0.31, 1.00; toward 0.48 / 0.49, 1.00; turning 0.20 / 0.56, 1.00;
-# crossing beside a moving ego 0.17 / 0.29, 0.97; crossing seen by a static ego 0.19 / 0.37,
-# 1.00; the approach scene's crossing car 0.30 / 0.47, 1.00 with a 5 m/s ego and 0.15 / 0.47,
-# 1.00 with a 10 m/s one. With the motion evidence's
+# 5 m/s 0.42 / 0.43, 1.00 (0.70 / 0.70 without the pooling); away at 12 m/s 0.14 / 0.32, 1.00;
+# toward 0.48 / 0.49, 1.00; turning 0.21 / 0.56, 1.00; crossing beside a moving ego 0.17 / 0.29,
+# 0.97; crossing seen by a static ego 0.20 / 0.38, 1.00; the approach scene's crossing car 0.35 /
+# 0.48, 1.00 with a 5 m/s ego and 0.16 / 0.51, 1.00 with a 10 m/s one. With the motion evidence's
 # static surface and unseen guards, before the pooling: away 0.12 / 0.32, 1.00; toward 0.48 / 0.49, 1.00; turning 0.21 / 0.56, 1.00;
 # crossing beside a moving ego 0.15 / 0.28, 0.97; crossing seen by a static ego 0.17 / 0.36, 1.00;
 # the approach scene's crossing car 0.38 / 0.51, 1.00 with a 5 m/s ego (seeds 6-11: 0.30, 0.26
@@ -688,9 +687,9 @@ def test_the_departure_pooling_fits_a_block_only_with_neighbours_whose_faces_agr
     print(f"{int((w_both > 0).sum())} blocks with departure fits, {touching} beside the other face's")
 
 
-# Measured (seeds 0-2, jax 0.10.2), with the departure pooling: error after 2 s 0.12 m/s, per cell
-# 0.15, dynamic-dominant after 1 s 1.00 (without it 0.14 / 0.17). The tests' 0.2 m grid: the
-# convergence test above (0.45; 0.70 without the pooling).
+# Measured (seeds 0-2, jax 0.10.2), with the departure pooling: error after 2 s 0.19 m/s, per cell
+# 0.22, dynamic-dominant after 1 s 1.00 (without it 0.14 / 0.17). The tests' 0.2 m grid: the
+# convergence test above (0.42; 0.70 without the pooling).
 @pytest.mark.slow
 def test_a_car_receding_at_5_mps_converges_on_the_papers_grid():
     _assert_the_moving_car_converges(FilterParams(max_range_m=60.0), "receding 5 m/s, paper grid",

@@ -423,27 +423,14 @@ def _blocks(values, params: FilterParams):
     return padded.reshape((hc, b, wc, b) + values.shape[2:])
 
 
-def _block_reduce(values, params: FilterParams, combine):
-    """``(H, W, ...)`` -> ``(Hc, Wc, ...)``: ``combine`` (an elementwise binary op) over each block.
-
-    Two stages of slice-wise ops, each one fused pass (over the b columns of each block, then
-    over its b rows), as in `_edge_gradients`: as one reduction over both, XLA hands the reduction
-    and its producers to YNNPACK, which took ~2 ms for each of the step's three 600 x 600 x 3
-    block sums (`face_orientation`) and 0.55 ms for the motion evidence's block maximum."""
-    b, _, _ = motion_blocks(params)
-    blocks = _blocks(values, params)  # (Hc, b, Wc, b, ...)
-    by_columns = functools.reduce(combine, [blocks[:, :, :, j] for j in range(b)])  # (Hc, b, Wc, ...)
-    return functools.reduce(combine, [by_columns[:, i] for i in range(b)])
-
-
 def _block_max(values, params: FilterParams):
     """``(H, W)`` non-negative -> ``(Hc, Wc)`` maximum over each block."""
-    return _block_reduce(values, params, jnp.maximum)
+    return _blocks(values, params).max(axis=(1, 3))
 
 
 def _block_sum(values, params: FilterParams):
     """``(H, W, C)`` -> ``(Hc, Wc, C)`` sums over each block."""
-    return _block_reduce(values, params, jnp.add)
+    return _blocks(values, params).sum(axis=(1, 3))
 
 
 def _neighbourhood(blocks, reduce, init):
@@ -717,9 +704,8 @@ def _edge_gradients(age, params: FilterParams, pooled: tuple[bool, ...] = ()):
     Args:
       age: ``(K, H, W)`` seconds since each cell's last event of each of K kinds.
       pooled: per kind, whether a valid block's gradient comes from its events together with
-        those of the neighbours that agree with it (`_pool_agreeing_blocks`), where that plane
-        fits them at least as well (R^2) as the block's own; its weight and validity stay its
-        own fit's.
+        those of the neighbours that agree with it (`_pool_agreeing_blocks`); its weight and
+        validity stay its own fit's.
     Returns:
       ``(g (K, Hc, Wc, 2) s/m in the grid frame, weight (K, Hc, Wc))``: weight = events x R^2 of
       the fit where the fit is valid (at least ``edge_min_events`` events, two event times, R^2
@@ -754,12 +740,8 @@ def _edge_gradients(age, params: FilterParams, pooled: tuple[bool, ...] = ()):
     for kind in range(kinds):
         g_kind = g[kind]
         if kind < len(pooled) and pooled[kind]:
-            g_pooled, r2_pooled, valid_pooled = _plane_fit(_pool_agreeing_blocks(sums[kind], g[kind], valid[kind], b * res), params)
-            # Only where the pooled plane fits at least as well as the block's own (R^2): the
-            # rows of one face at other scans extend its plane; events at no steady time (a
-            # side face's flicker) pooled lower the fit.
-            pooled_fits = valid[kind] & valid_pooled & (r2_pooled >= r2[kind])
-            g_kind = jnp.where(pooled_fits[..., None], g_pooled, g_kind)
+            g_pooled, _, valid_pooled = _plane_fit(_pool_agreeing_blocks(sums[kind], g[kind], valid[kind], b * res), params)
+            g_kind = jnp.where((valid[kind] & valid_pooled)[..., None], g_pooled, g_kind)
         fits.append(g_kind)
     g = jnp.stack(fits)
     return g, jnp.where(valid, sums[..., 0] * r2, 0.0)

@@ -130,11 +130,10 @@ class FilterParams:
       edge_min_fit: R^2 a block's plane fit of the event times needs, in [0, 1). Newborn
         particles where the edge velocity is valid are born at it (``informed_birth_std_mps``).
       edge_departure_pooling (static): fit each block's departures together with those of the
-        neighbouring blocks whose own departure fits agree with its, where that plane fits them
-        at least as well (True, the default; `dogm._pool_agreeing_blocks`: a scan leaves one row
-        of departures, so a 1 m block holds two rows of a 5 m/s rear), or each block's alone
-        (False: the filter from before it, bit for bit, and what a stored config without the
-        field ran).
+        neighbouring blocks whose own departure fits agree with its (True, the default;
+        `dogm._pool_agreeing_blocks`: a scan leaves one row of departures, so a 1 m block holds
+        two rows of a 5 m/s rear), or each block's alone (False: the filter from before it, bit
+        for bit, and what a stored config without the field ran).
       edge_max_residual: the edge velocity is valid only where it meets the constraints it was
         solved from: their mean squared relative normal-speed error ``mean_w (g . v - 1)^2`` at
         it below this (>= 0; 0: no such test, the filter from before it). Inconsistent

@@ -135,9 +135,8 @@ def _edge_fit(edge_age, params: FilterParams):
         gx, gy, r2, valid = _plane_fit(sums, params)
         if kind == 1 and params.edge_departure_pooling:
             pooled = _pool_agreeing_blocks(sums, gx, gy, valid, f32(b) * res)
-            px, py, pooled_r2, pooled_valid = _plane_fit(pooled, params)
-            pooled_fits = valid & pooled_valid & (pooled_r2 >= r2)
-            gx, gy = np.where(pooled_fits, px, gx), np.where(pooled_fits, py, gy)
+            px, py, _, pooled_valid = _plane_fit(pooled, params)
+            gx, gy = np.where(valid & pooled_valid, px, gx), np.where(valid & pooled_valid, py, gy)
         wb = np.where(valid, sums[..., 0] * r2, f32(0))
         constraints = constraints + np.stack([wb, wb * gx * gx, wb * gy * gy, wb * gx * gy, wb * gx, wb * gy], -1)
     constraints = _window(constraints.astype(f32), 1, np.sum)
