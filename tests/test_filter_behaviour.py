@@ -680,7 +680,8 @@ def test_the_departure_pooling_fits_a_block_only_with_neighbours_whose_faces_agr
         mine = w_alone > 0
         assert np.array_equal(w_both[mine], w_alone[mine]) and np.array_equal(g_both[mine], g_alone[mine])
         other = (w_both > 0) & ~mine
-        touching += int((mine & (np.asarray(jax.lax.reduce_window(jnp.asarray(other, jnp.float32), 0.0, jax.lax.max, (3, 3), (1, 1), "SAME")) > 0)).sum())
+        beside_other = np.asarray(dogm._neighbourhood(jnp.asarray(other, jnp.float32), jax.lax.max, 0.0)) > 0
+        touching += int((mine & beside_other).sum())
     assert touching >= 2  # the faces' blocks are neighbours: the test tests something
     g_own, _ = (np.asarray(a)[1] for a in gradients(jnp.asarray(both), params, (False, False)))
     assert not np.allclose(g_own[w_both > 0], g_both[w_both > 0])

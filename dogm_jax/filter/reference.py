@@ -16,6 +16,8 @@ from dogm_jax.filter.dogm import (
     _FACE_TURN_MAX_RAD_PER_S,
     _FACE_TURN_MIN_COHERENCE,
     _NEVER_S,
+    _POOL_MAX_SPEED_RATIO,
+    _POOL_MIN_COS,
     _VACATED_DOMINANCE_HIGH,
     _VACATED_DOMINANCE_LOW,
     FilterState,
@@ -172,7 +174,8 @@ def _plane_fit(sums, params: FilterParams):
 
 def _pool_agreeing_blocks(sums, gx, gy, valid, block_m):
     """Each valid block's sums plus those of its 8 neighbours whose valid fits agree with its own
-    (normals within acos 0.8, normal speeds within 2x), moved into its frame (`dogm._pool_agreeing_blocks`)."""
+    (normals within acos `_POOL_MIN_COS`, normal speeds within `_POOL_MAX_SPEED_RATIO`), moved into
+    its frame (`dogm._pool_agreeing_blocks`)."""
     hc, wc, _ = sums.shape
     norm = np.hypot(gx, gy)
     pooled = sums.copy()
@@ -185,8 +188,8 @@ def _pool_agreeing_blocks(sums, gx, gy, valid, block_m):
             cols_c, cols_n = slice(max(-dj, 0), wc - max(dj, 0)), slice(max(dj, 0), wc - max(-dj, 0))
             gxc, gyc, nc = gx[rows_c, cols_c], gy[rows_c, cols_c], norm[rows_c, cols_c]
             gxn, gyn, nn = gx[rows_n, cols_n], gy[rows_n, cols_n], norm[rows_n, cols_n]
-            agree = (valid[rows_c, cols_c] & valid[rows_n, cols_n] & (gxc * gxn + gyc * gyn > f32(0.8) * nc * nn)
-                     & (nn < f32(2) * nc) & (nc < f32(2) * nn))
+            agree = (valid[rows_c, cols_c] & valid[rows_n, cols_n] & (gxc * gxn + gyc * gyn > f32(_POOL_MIN_COS) * nc * nn)
+                     & (nn < f32(_POOL_MAX_SPEED_RATIO) * nc) & (nc < f32(_POOL_MAX_SPEED_RATIO) * nn))
             # Positions inside a block fall with its row and column: the neighbour's events lie
             # di (dj) blocks lower in x (y) in the block's frame.
             dx, dy = -f32(di) * block_m, -f32(dj) * block_m
